@@ -1,0 +1,1 @@
+"""Pure hydraulic numerics of the pipeline: no I/O, no asyncio."""

@@ -1,0 +1,1 @@
+"""Plant simulator: the hydraulic model with drives and sensors, and its PLC process."""

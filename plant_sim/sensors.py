@@ -1,0 +1,139 @@
+"""Field instruments: noise and faults between the true plant state and the tags.
+
+Signal names are the tag names of the tag table (``config/tags.toml``):
+``flow_m3_s``, ``<station>_suction_pressure_bar``,
+``<station>_discharge_pressure_bar``, ``<station>_speed``,
+``route_<km>km_pressure_bar``, ``tank_pressure_bar``, with ``<station>`` the
+station name in lower case (``nps1``). A reading is a float, NaN (the
+transmitter sends NaN), or ``None`` (no reading: dropout).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from oilpipe.config import PipelineConfig
+from oilpipe.scenarios import NoiseConfig, SensorFaultEvent
+from plant_sim.model import PlantOutputs
+
+__all__ = [
+    "station_prefix",
+    "route_tag",
+    "measurement_names",
+    "true_signals",
+    "ActiveFault",
+    "Sensors",
+    "OUT_OF_RANGE",
+]
+
+OUT_OF_RANGE = math.inf
+"""Marker for a transmitter's out-of-range code; the wire encodes it as its error value."""
+
+
+def station_prefix(name: str) -> str:
+    return name.lower()
+
+
+def route_tag(km: float) -> str:
+    return f"route_{km:g}km_pressure_bar".replace(".", "p")
+
+
+def measurement_names(pipeline: PipelineConfig) -> list[str]:
+    names = ["flow_m3_s"]
+    for s in pipeline.stations:
+        p = station_prefix(s.name)
+        names += [f"{p}_suction_pressure_bar", f"{p}_discharge_pressure_bar", f"{p}_speed"]
+    names += [route_tag(km) for km in pipeline.route_points_km]
+    names.append("tank_pressure_bar")
+    return names
+
+
+def true_signals(out: PlantOutputs, pipeline: PipelineConfig) -> dict[str, float]:
+    sig = {"flow_m3_s": out.flow_m3_s}
+    for k, s in enumerate(pipeline.stations):
+        p = station_prefix(s.name)
+        sig[f"{p}_suction_pressure_bar"] = out.suction_bar[k]
+        sig[f"{p}_discharge_pressure_bar"] = out.discharge_bar[k]
+        sig[f"{p}_speed"] = out.speeds[k]
+    for km, v in zip(pipeline.route_points_km, out.route_pressure_bar, strict=True):
+        sig[route_tag(km)] = v
+    sig["tank_pressure_bar"] = out.tank_pressure_bar
+    return sig
+
+
+@dataclass
+class ActiveFault:
+    event: SensorFaultEvent
+    held: float | None = None
+
+    def active(self, t_s: float) -> bool:
+        return self.event.t_s <= t_s + 1e-9 and (self.event.end_s is None or t_s < self.event.end_s - 1e-9)
+
+
+@dataclass
+class Sensors:
+    """Noise (seeded, one stream per run) and faults, applied to the true signals each cycle."""
+
+    noise: NoiseConfig
+    names: list[str]
+    faults: list[ActiveFault] = field(default_factory=list)
+    _rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.noise.seed)
+        unknown = [f.event.tag for f in self.faults if f.event.tag not in self.names]
+        if unknown:
+            raise ValueError(f"sensor fault on unknown tag(s) {unknown}; tags are {self.names}")
+
+    def add_fault(self, event: SensorFaultEvent) -> None:
+        if event.tag not in self.names:
+            raise ValueError(f"sensor fault on unknown tag {event.tag!r}; tags are {self.names}")
+        self.faults.append(ActiveFault(event))
+
+    def clear_faults(self) -> None:
+        self.faults.clear()
+
+    def _sigma(self, name: str) -> float:
+        if name == "flow_m3_s":
+            return self.noise.flow_sigma_m3_s
+        if name.endswith("_pressure_bar"):
+            return self.noise.pressure_sigma_bar
+        if name.endswith("_speed"):
+            return self.noise.speed_sigma
+        return 0.0
+
+    def read(self, true: dict[str, float], t_s: float) -> dict[str, float | None]:
+        # One normal draw per tag and cycle, in a fixed order, so a fault never shifts the noise stream.
+        draws = self._rng.standard_normal(len(self.names))
+        readings: dict[str, float | None] = {
+            name: true[name] + self._sigma(name) * float(d) for name, d in zip(self.names, draws, strict=True)
+        }
+        for f in self.faults:
+            if not f.active(t_s):
+                f.held = None
+                continue
+            ev = f.event
+            value = readings[ev.tag]
+            if ev.fault == "freeze":
+                if f.held is None:
+                    f.held = value
+                readings[ev.tag] = f.held
+            elif ev.fault == "bias":
+                readings[ev.tag] = None if value is None else value + ev.magnitude
+            elif ev.fault == "drift":
+                readings[ev.tag] = None if value is None else value + ev.magnitude * (t_s - ev.t_s)
+            elif ev.fault == "spike":
+                # One sample off at the fault's start; the value is clean again from the next cycle.
+                if f.held is None:
+                    f.held = 1.0
+                    readings[ev.tag] = None if value is None else value + ev.magnitude
+            elif ev.fault == "nan":
+                readings[ev.tag] = math.nan
+            elif ev.fault == "dropout":
+                readings[ev.tag] = None
+            elif ev.fault == "out_of_range":
+                readings[ev.tag] = OUT_OF_RANGE
+        return readings
