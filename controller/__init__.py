@@ -1,0 +1,1 @@
+"""Control numerics (estimation, identification, MPC, PID, modes) and the controller service."""

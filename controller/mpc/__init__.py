@@ -1,0 +1,1 @@
+"""Adaptive-predictive controller: Kalman filter, RLS identifier, constrained two-station MPC."""

@@ -1,0 +1,118 @@
+"""Measurement validation: nothing unchecked reaches the estimator or the pumps.
+
+Each cycle every reading is checked for: no reading (read failure, bad
+quality), NaN, outside its engineering range, frozen (identical for N cycles
+where noise is expected), and an incredible jump from the last good value.
+A bad reading is replaced by the last good one and flagged; a jump that
+persists for a few cycles is a new level, not a spike, and is accepted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from controller.base import ProcessValues
+from controller.settings import ValidationSettings
+from oilpipe.config import PipelineConfig
+
+__all__ = ["SignalRanges", "default_ranges", "Validator", "Verdict"]
+
+SignalRanges = dict[str, tuple[float, float]]
+ACCEPT_JUMP_AFTER = 3
+
+
+def default_ranges(pipeline: PipelineConfig) -> SignalRanges:
+    """Transmitter ranges when no tag table is given: what a real line's instruments would span."""
+    ranges: SignalRanges = {"flow_m3_s": (-0.1, 2.0), "tank_pressure_bar": (0.0, 100.0)}
+    for s in pipeline.stations:
+        p = s.name.lower()
+        ranges[f"{p}_suction_pressure_bar"] = (0.0, 100.0)
+        ranges[f"{p}_discharge_pressure_bar"] = (0.0, 100.0)
+        ranges[f"{p}_speed"] = (0.0, 1.5)
+    for km in pipeline.route_points_km:
+        ranges[f"route_{km:g}km_pressure_bar".replace(".", "p")] = (0.0, 100.0)
+    return ranges
+
+
+@dataclass
+class _Track:
+    last_good: float | None = None
+    last_raw: float | None = None
+    same_count: int = 0
+    jump_count: int = 0
+
+
+@dataclass(frozen=True)
+class Verdict:
+    pv: ProcessValues
+    reasons: dict[str, str]
+    """Tag name -> why it is bad this cycle (missing, nan, range, frozen, jump)."""
+
+
+@dataclass
+class Validator:
+    pipeline: PipelineConfig
+    settings: ValidationSettings
+    ranges: SignalRanges = field(default_factory=dict)
+    _tracks: dict[str, _Track] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        if not self.ranges:
+            self.ranges = default_ranges(self.pipeline)
+        self._prefixes = [s.name.lower() for s in self.pipeline.stations]
+        self._route = [f"route_{km:g}km_pressure_bar".replace(".", "p") for km in self.pipeline.route_points_km]
+
+    def _max_step(self, name: str) -> float:
+        if name == "flow_m3_s":
+            return self.settings.flow_max_step_m3_s
+        if name.endswith("_pressure_bar"):
+            return self.settings.pressure_max_step_bar
+        return math.inf
+
+    def _check(self, name: str, value: float | None) -> tuple[float, str | None]:
+        tr = self._tracks.setdefault(name, _Track())
+        reason = None
+        if value is None:
+            reason = "missing"
+        elif math.isnan(value):
+            reason = "nan"
+        else:
+            lo, hi = self.ranges.get(name, (-math.inf, math.inf))
+            if not lo <= value <= hi:
+                reason = "range"
+        if reason is None and not name.endswith("_speed"):
+            tr.same_count = tr.same_count + 1 if value == tr.last_raw else 1
+            tr.last_raw = value
+            if tr.same_count >= self.settings.frozen_cycles:
+                reason = "frozen"
+        if reason is None and tr.last_good is not None and abs(value - tr.last_good) > self._max_step(name):
+            tr.jump_count += 1
+            if tr.jump_count < ACCEPT_JUMP_AFTER:
+                reason = "jump"
+        if reason is None:
+            tr.jump_count = 0
+            tr.last_good = value
+            return value, None
+        fallback = tr.last_good if tr.last_good is not None else math.nan
+        return fallback, reason
+
+    def validate(self, readings: dict[str, float | None], t_s: float) -> Verdict:
+        reasons: dict[str, str] = {}
+        values: dict[str, float] = {}
+        for name in self.ranges:
+            v, why = self._check(name, readings.get(name))
+            values[name] = v
+            if why:
+                reasons[name] = why
+        p1, p2 = self._prefixes[:2]
+        pv = ProcessValues(
+            t_s=t_s,
+            flow_m3_s=values["flow_m3_s"],
+            speeds=(values[f"{p1}_speed"], values[f"{p2}_speed"]),
+            suction_bar=(values[f"{p1}_suction_pressure_bar"], values[f"{p2}_suction_pressure_bar"]),
+            discharge_bar=(values[f"{p1}_discharge_pressure_bar"], values[f"{p2}_discharge_pressure_bar"]),
+            route_pressure_bar=tuple(values[r] for r in self._route),
+            bad=frozenset(reasons),
+        )
+        return Verdict(pv=pv, reasons=reasons)

@@ -1,0 +1,369 @@
+"""The offline closed-loop study: plant, instruments and the control core in one process.
+
+``run_scenario`` reads like the experiment it is: build the plant and the
+instruments from the configs, let the control core start the line (or take
+over a running one), apply the scenario's schedules and events cycle by
+cycle, and record every cycle. ``evaluate`` turns the record into the
+metrics of ``oilpipe.metrics``; ``write_outputs`` writes metrics.json,
+timeseries.csv and the report.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.core import ControlCore, CycleResult
+from controller.modes import Mode
+from controller.settings import ControllerSettings
+from oilpipe import metrics as m
+from oilpipe.config import PlantConfig
+from oilpipe.hydraulics.line import Line, driving_pressure_pa
+from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilpipe.scenarios import (
+    CommandEvent,
+    ManualSpeedEvent,
+    ModeEvent,
+    Scenario,
+    SensorFaultEvent,
+    StationTripEvent,
+)
+from plant_sim.model import PlantOutputs, make_plant
+from plant_sim.sensors import Sensors, measurement_names, true_signals
+
+__all__ = ["RunRecord", "run_scenario", "evaluate", "write_outputs", "Progress"]
+
+BAND_FRACTION = 0.02
+PROFILE_MOMENTS_FRACTIONS = (0.0, 0.1, 0.2, 0.45, 1.0)
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass
+class RunRecord:
+    """One row per cycle: the plant's true state at t, what was measured, and what the core decided."""
+
+    controller: str
+    scenario: Scenario
+    plant: PlantConfig
+    rows: list[dict] = field(default_factory=list)
+    profiles: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    transitions: list[dict] = field(default_factory=list)
+    wall_s: float = 0.0
+
+    def column(self, name: str) -> np.ndarray:
+        return np.array([r[name] for r in self.rows], dtype=float)
+
+    def strings(self, name: str) -> list[str]:
+        return [str(r[name]) for r in self.rows]
+
+
+def _station_index(plant: PlantConfig, name: str) -> int:
+    names = [s.name for s in plant.pipeline.stations]
+    low = [n.lower() for n in names]
+    if name.lower() not in low:
+        raise ValueError(f"unknown station {name!r}; stations are {names}")
+    return low.index(name.lower())
+
+
+def _row(t: float, out: PlantOutputs, readings: dict, res: CycleResult) -> dict:
+    d = res.diagnostics
+    return {
+        "t_s": t,
+        "flow_true_m3_s": out.flow_m3_s,
+        "flow_measured_m3_s": readings.get("flow_m3_s") if readings.get("flow_m3_s") is not None else math.nan,
+        "setpoint_m3_s": res.setpoint_m3_s,
+        "nps1_speed_cmd": res.speeds[0],
+        "nps2_speed_cmd": res.speeds[1],
+        "nps1_speed": out.speeds[0],
+        "nps2_speed": out.speeds[1],
+        "nps1_suction_bar": out.suction_bar[0],
+        "nps1_discharge_bar": out.discharge_bar[0],
+        "nps2_suction_bar": out.suction_bar[1],
+        "nps2_discharge_bar": out.discharge_bar[1],
+        "nps2_running": float(out.running[1] and out.speeds[1] > 0.0),
+        "min_line_bar": out.min_line_bar,
+        "max_pressure_bar": out.max_pressure_bar,
+        "viscosity_m2_s": out.viscosity_m2_s,
+        "flow_estimate_m3_s": float(d.get("flow_estimate_m3_s", math.nan)),
+        "disturbance_estimate_m3_s": float(d.get("disturbance_estimate_m3_s", math.nan)),
+        "a_hat": float(d.get("a_hat", math.nan)),
+        "qp_status": str(d.get("qp_status", "")),
+        "fallback_rung": float(d.get("fallback_rung", 0) or 0),
+        "mode": str(res.mode),
+        "status": res.status,
+        "compute_ms": res.compute_ms,
+    }
+
+
+def run_scenario(
+    scenario: Scenario,
+    plant_config: PlantConfig,
+    settings: ControllerSettings,
+    controller: str,
+    progress: Progress | None = None,
+) -> RunRecord:
+    """Run one scenario with one operating controller; returns the per-cycle record."""
+    cfg = plant_config.model_copy(update={"plant_model": scenario.plant_model})
+    dt = scenario.cycle_s
+    nu0 = scenario.viscosity_at(0.0)
+    line = Line.from_config(cfg)
+    core = ControlCore(cfg, settings, dt, scenario.setpoint_at(0.0), scenario.startup_s, operating=controller)
+    if scenario.start_from_rest:
+        plant = make_plant(cfg)
+        plant.set_viscosity(nu0)
+        core.command("start", 0.0, user="scenario")
+    else:
+        point = steady_point_for_flow(line, scenario.setpoint_at(0.0), nu0, settings.split.rule, settings.split.suction_margin_bar)
+        plant = make_plant(cfg, flow_m3_s=steady_flow(line, point.speeds, nu0), speeds=point.speeds)
+        plant.set_viscosity(nu0)
+        core.take_over(point.speeds, (True, True), Mode.AUTO, 0.0)
+    sensors = Sensors(scenario.noise, measurement_names(cfg.pipeline))
+    tripped: set[int] = set()
+    record = RunRecord(controller=controller, scenario=scenario, plant=cfg)
+    n = scenario.cycles
+    moments = sorted({min(n - 1, int(round(f * (n - 1)))) for f in PROFILE_MOMENTS_FRACTIONS})
+    events = sorted(scenario.events, key=lambda e: e.t_s)
+    next_event = 0
+    wall0 = time.perf_counter()
+    out = plant.outputs
+    for k in range(n):
+        t = k * dt
+        plant.set_viscosity(scenario.viscosity_at(t))
+        sp = scenario.setpoint_at(t)
+        if sp != core.op.setpoint_m3_s:
+            core.set_setpoint(sp)
+        while next_event < len(events) and events[next_event].t_s <= t + 1e-9:
+            ev = events[next_event]
+            next_event += 1
+            if isinstance(ev, SensorFaultEvent):
+                sensors.add_fault(ev)
+            elif isinstance(ev, StationTripEvent):
+                tripped.add(_station_index(cfg, ev.station))
+            elif isinstance(ev, ModeEvent):
+                core.command(ev.mode, t, user="scenario")
+            elif isinstance(ev, ManualSpeedEvent):
+                core.set_manual_speed(_station_index(cfg, ev.station), ev.speed)
+            elif isinstance(ev, CommandEvent):
+                core.command(ev.command, t, user="scenario")
+            # plant_fault events concern the plant process (HIL) and do nothing offline
+        readings = sensors.read(true_signals(out, cfg.pipeline), t)
+        res = core.step(readings, t)
+        for i, run in enumerate(res.run):
+            plant.set_running(i, run and i not in tripped)
+        record.rows.append(_row(t, out, readings, res))
+        record.transitions += [
+            {"t_s": tr.t_s, "from": str(tr.source), "to": str(tr.target), "reason": tr.reason, "by": tr.by}
+            for tr in res.transitions
+        ]
+        if k in moments:
+            record.profiles.append(_profile_with_suctions(out, line))
+        out = plant.step(res.speeds, dt)
+        if progress is not None:
+            progress(k + 1, n)
+    record.wall_s = time.perf_counter() - wall0
+    return record
+
+
+def _profile_with_suctions(out: PlantOutputs, line: Line) -> tuple[float, np.ndarray, np.ndarray]:
+    """The profile with each station's suction just before its discharge, so the jump is drawn upright."""
+    x, p = out.profile.x_km.copy(), out.profile.pressure_bar.copy()
+    for k in sorted(range(len(line.station_index)), reverse=True):
+        i = line.station_index[k]
+        if k:  # NPS-1's suction is the supply tank, outside the line
+            x = np.insert(x, i, x[i])
+            p = np.insert(p, i, out.suction_bar[k])
+    return out.time_s, x, p
+
+
+def _operation_window(rec: RunRecord) -> tuple[float, float]:
+    sc = rec.scenario
+    start = sc.operation_start_s
+    stops = [e.t_s for e in sc.events if isinstance(e, CommandEvent) and e.command == "stop"]
+    end = min(stops) if stops else sc.duration_s
+    return start, end
+
+
+def _viscosity_jump(rec: RunRecord) -> tuple[float, float, float] | None:
+    sched = rec.scenario.viscosity
+    if len(sched) < 2:
+        return None
+    return sched[1].t_s, sched[0].m2_s, sched[1].m2_s
+
+
+def _true_discrete_pole(rec: RunRecord, t_s: float) -> float:
+    """exp(-dt / tau) of the true plant at the recorded operating point: what a_hat should be. [-]"""
+    line = Line.from_config(rec.plant)
+    t = rec.column("t_s")
+    i = int(np.searchsorted(t, t_s) - 1)
+    row = rec.rows[max(i, 0)]
+    q = row["flow_true_m3_s"]
+    speeds = (row["nps1_speed"], row["nps2_speed"])
+    nu = row["viscosity_m2_s"]
+    dq = 1e-4
+    slope = (driving_pressure_pa(line, q + dq, speeds, nu) - driving_pressure_pa(line, q - dq, speeds, nu)) / (2 * dq)
+    tau = line.pipeline.inertance_pa_s2_m3 / -slope
+    return math.exp(-rec.scenario.cycle_s / tau)
+
+
+def evaluate(rec: RunRecord) -> dict:
+    """The metrics of one run (keys documented in the module docstring of oilpipe.metrics)."""
+    sc, cfg = rec.scenario, rec.plant
+    lim = cfg.limits
+    dt = sc.cycle_s
+    t = rec.column("t_s")
+    q = rec.column("flow_true_m3_s")
+    sp = rec.column("setpoint_m3_s")
+    t0, t1 = _operation_window(rec)
+    op = (t >= t0 - 1e-9) & (t < t1 - 1e-9)
+    e = q - sp
+    res: dict = {}
+    res.update(m.error_integrals(t[op], e[op], dt, t0))
+    res["max_abs_error_l_s"] = float(np.max(np.abs(e[op])) * 1e3) if op.any() else None
+    res["time_outside_band_s"] = m.time_outside_band_s(e[op], sp[op], BAND_FRACTION, dt)
+    res["overshoot_pct"] = m.overshoot_pct(q[op], sp[op])
+    sp_changes = [s.t_s for s in sc.setpoint if t0 < s.t_s < t1]
+    t_ref = max([t0, *sp_changes])
+    res["settling_time_s"] = m.settling_time_s(t[op], e[op], sp[op], BAND_FRACTION, t_ref)
+    jump = _viscosity_jump(rec)
+    res["k_dist"] = None
+    if jump is not None and t0 <= jump[0] < t1:
+        t_j, nu_a, nu_b = jump
+        line = Line.from_config(cfg)
+        i = int(np.searchsorted(t, t_j) - 1)
+        speeds = (rec.rows[i]["nps1_speed"], rec.rows[i]["nps2_speed"])
+        dq_open = steady_flow(line, speeds, nu_b) - steady_flow(line, speeds, nu_a)
+        after = op & (t >= t_j)
+        res["k_dist"] = m.k_dist(e[after], dq_open)
+    n2_run = rec.column("nps2_running") > 0.5
+    res["min_line_pressure_bar"] = float(np.min(rec.column("min_line_bar")))
+    res["min_nps2_suction_bar"] = float(np.min(rec.column("nps2_suction_bar")[n2_run])) if n2_run.any() else None
+    res["max_pressure_bar"] = float(np.max(rec.column("max_pressure_bar")))
+    dp = np.maximum(
+        rec.column("nps1_discharge_bar") - rec.column("nps1_suction_bar"),
+        rec.column("nps2_discharge_bar") - rec.column("nps2_suction_bar"),
+    )
+    res["max_station_dp_mpa"] = float(np.max(dp) / 10.0)
+    rate = np.maximum(m.max_rate(rec.column("nps1_discharge_bar"), dt), m.max_rate(rec.column("nps2_discharge_bar"), dt))
+    res["max_pressure_rate_bar_s"] = float(np.max(rate))
+    violations = limit_violations(rec, rate, dp, n2_run, op)
+    res["limit_violation_cycles"] = int(np.count_nonzero(violations))
+    res["cycle_compute_ms"] = m.percentiles_ms(rec.column("compute_ms"))
+    # Adaptive-controller figures, where the controller reports estimates.
+    d_hat = rec.column("disturbance_estimate_m3_s")
+    if np.isfinite(d_hat).any():
+        res["disturbance_response_s"] = (
+            m.response_time_s(t, np.nan_to_num(d_hat), jump[0], 300.0) if jump is not None else None
+        )
+        a_hat = rec.column("a_hat")
+        if jump is not None:
+            i = int(np.searchsorted(t, jump[0]) - 1)
+            a_true = _true_discrete_pole(rec, jump[0])
+            res["a_hat_error_pct_before_jump"] = float(abs(a_hat[i] - a_true) / a_true * 100.0)
+        else:
+            res["a_hat_error_pct_before_jump"] = None
+        qp = rec.strings("qp_status")
+        res["qp_failures"] = int(sum(1 for s in qp if s and s != "solved"))
+    modes = rec.strings("mode")
+    res["fallback_cycles"] = int(
+        sum(1 for md, rung in zip(modes, rec.column("fallback_rung"), strict=True) if md == "Fallback" or rung > 0)
+    )
+    statuses = rec.strings("status")
+    res["setpoint_unreachable_s"] = float(sum(1 for s in statuses if s == "setpoint_unreachable") * dt)
+    return res
+
+
+def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_run: np.ndarray, op: np.ndarray) -> np.ndarray:
+    """Per cycle: is any limit broken? The set of limits is the one documented in docs/physics.md."""
+    cfg = rec.plant
+    lim = cfg.limits
+    tol = 1e-9
+    bad = rec.column("max_pressure_bar") > lim.pressure_max_bar + tol
+    bad |= dp_bar > lim.station_dp_max_mpa * 10.0 + tol
+    bad |= rate > lim.pressure_rate_max_bar_s + tol
+    s2 = cfg.pipeline.stations[1].suction_pressure_min_bar
+    if s2 is not None:
+        bad |= n2_run & (rec.column("nps2_suction_bar") < s2 - tol)
+    p_min = np.where(op, lim.line_pressure_min_bar, lim.line_pressure_min_transient_bar)
+    bad |= rec.column("min_line_bar") < p_min - tol
+    for k, st in enumerate(cfg.pipeline.stations[:2]):
+        n = rec.column(f"nps{k + 1}_speed_cmd")
+        bad |= n > st.speed_max + tol
+        bad |= op & (n > 0.0) & (n < st.speed_min - tol)
+        bad |= m.max_rate(n, 1.0) > lim.speed_rate_max_per_cycle + tol
+    return bad
+
+
+TIMESERIES_COLUMNS = (
+    "t_s", "flow_true_m3_s", "flow_measured_m3_s", "setpoint_m3_s", "nps1_speed_cmd", "nps2_speed_cmd",
+    "nps1_speed", "nps2_speed", "nps1_suction_bar", "nps1_discharge_bar", "nps2_suction_bar",
+    "nps2_discharge_bar", "min_line_bar", "max_pressure_bar", "viscosity_m2_s", "flow_estimate_m3_s",
+    "disturbance_estimate_m3_s", "a_hat", "qp_status", "fallback_rung", "mode", "status", "compute_ms",
+)
+
+
+def write_timeseries(records: list[RunRecord], path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(("controller", *TIMESERIES_COLUMNS))
+        for rec in records:
+            for r in rec.rows:
+                w.writerow((rec.controller, *(_fmt(r[c]) for c in TIMESERIES_COLUMNS)))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.9g}"
+    return str(v)
+
+
+def write_outputs(records: list[RunRecord], out_dir: Path, report: bool = True) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = {
+        "scenario": records[0].scenario.name,
+        "plant_model": records[0].plant.plant_model,
+        "dt_s": records[0].scenario.cycle_s,
+        "wall_s": sum(r.wall_s for r in records),
+        "controllers": {r.controller: evaluate(r) for r in records},
+        "transitions": {r.controller: r.transitions for r in records},
+    }
+    (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2, allow_nan=False, default=_json_default))
+    write_timeseries(records, out_dir / "timeseries.csv")
+    if report:
+        from oilpipe.report import write_report
+
+        write_report(records, doc, out_dir)
+    return doc
+
+
+def _json_default(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"not JSON serialisable: {type(v)}")
+
+
+def terminal_progress(label: str) -> Progress | None:
+    """A progress bar on stderr when it is a terminal; nothing otherwise."""
+    if not sys.stderr.isatty():
+        return None
+    last = [-1]
+
+    def show(done: int, total: int) -> None:
+        pct = done * 100 // total
+        if pct != last[0]:
+            last[0] = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{label:>12} [{bar:<25}] {pct:3d}%")
+            if done == total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+    return show
