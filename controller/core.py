@@ -11,9 +11,9 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from controller.base import ControlOutput, OperatingController, ProcessValues
+from controller.base import OperatingController, ProcessValues
 from controller.modes import Mode, ModeMachine, Transition
 from controller.pid import PidController
 from controller.registry import make_operating_controller
@@ -149,7 +149,10 @@ class ControlCore:
             self._fall_back("hold", f"controller exception: {exc}", t_s)
             proposal, status = self.applied, "controller_exception"
         allow_low = self.modes.mode in (Mode.STARTING, Mode.STOPPING, Mode.STOPPED)
-        speeds = clamp_speeds(proposal, self.applied, self.limits, self.run, allow_below_min=allow_low)
+        speeds = clamp_speeds(
+            proposal, self.applied, self.limits, self.run, allow_below_min=allow_low,
+            flow_m3_s=pv.flow_m3_s if pv.flow_ok else None, suction_bar=pv.suction_bar,
+        )
         self.applied = (speeds[0], speeds[1])
         transitions, self._pending = tuple(self._pending), []
         return CycleResult(

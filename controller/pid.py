@@ -48,7 +48,8 @@ def plant_first_order(split: SplitMap, flow_m3_s: float, dq: float = 1e-3) -> tu
 
 def simc_tuning(split: SplitMap, flow_m3_s: float, settings: PidSettings) -> PidTuning:
     gain, tau = plant_first_order(split, flow_m3_s)
-    tc, theta = settings.closed_loop_time_constant_s, settings.dead_time_s
+    tc = settings.closed_loop_time_constant_s if settings.closed_loop_time_constant_s is not None else tau
+    theta = settings.dead_time_s
     kc = settings.kc if settings.kc is not None else tau / (gain * (tc + theta))
     ti = settings.ti_s if settings.ti_s is not None else min(tau, 4.0 * (tc + theta))
     tt = settings.tracking_time_s if settings.tracking_time_s is not None else ti

@@ -14,6 +14,7 @@ import math
 from collections.abc import Sequence
 
 from oilpipe.config import G_M_S2, PlantConfig
+from oilpipe.hydraulics.pump import speed_for_pressure_rise
 
 __all__ = ["SpeedLimits", "clamp_speeds", "is_finite_speeds"]
 
@@ -21,8 +22,15 @@ __all__ = ["SpeedLimits", "clamp_speeds", "is_finite_speeds"]
 class SpeedLimits:
     """Speed, speed-rate and pressure-rate limits of the stations, from the plant config."""
 
-    def __init__(self, config: PlantConfig, cycle_s: float, pressure_rate_share: float = 0.8):
+    def __init__(
+        self, config: PlantConfig, cycle_s: float, pressure_rate_share: float = 0.8, pressure_margin_bar: float = 0.3
+    ):
         st = config.pipeline.stations
+        self._curves = tuple(s.pump for s in st)
+        self._rho = config.pipeline.density_kg_m3
+        lim = config.limits
+        self._rise_max_bar = lim.station_dp_max_mpa * 10.0 - pressure_margin_bar
+        self._discharge_max_bar = lim.pressure_max_bar - pressure_margin_bar
         self.speed_min = tuple(s.speed_min for s in st)
         self.speed_max = tuple(s.speed_max for s in st)
         self.rate_per_cycle = config.limits.speed_rate_max_per_cycle
@@ -34,6 +42,19 @@ class SpeedLimits:
         length = config.pipeline.length_km
         self._downstream_share = tuple((length - s.position_km) / length for s in st)
         self.max_dp_per_cycle_bar = config.limits.pressure_rate_max_bar_s * cycle_s * pressure_rate_share
+
+    def pressure_ceilings(self, flow_m3_s: float, suction_bar: Sequence[float]) -> list[float]:
+        """Highest speed of each station that keeps its dP and discharge inside the limits now. [-]
+
+        A discharge-pressure override, as station controllers have: at the
+        measured flow and suction, the pump curve gives the speed at which the
+        station would reach its dP or P_max limit (less a margin).
+        """
+        out = []
+        for curve, suction in zip(self._curves, suction_bar, strict=True):
+            rise_bar = min(self._rise_max_bar, self._discharge_max_bar - suction)
+            out.append(speed_for_pressure_rise(max(rise_bar, 0.0) * 1e5, max(flow_m3_s, 0.0), curve, self._rho))
+        return out
 
     def discharge_steps_bar(self, speeds: Sequence[float], steps: Sequence[float]) -> list[float]:
         """Immediate discharge-pressure change of each station for speed steps. [bar]"""
@@ -56,13 +77,22 @@ def clamp_speeds(
     limits: SpeedLimits,
     running: Sequence[bool] = (True, True),
     allow_below_min: bool = False,
+    flow_m3_s: float | None = None,
+    suction_bar: Sequence[float] | None = None,
 ) -> tuple[float, ...]:
     """Speeds that respect every limit, as close to ``proposed`` as the limits allow.
 
     A non-finite proposal is replaced by the previous speed. A station that is
     not running gets 0. ``allow_below_min`` lets start-up and stop ramps pass
-    through the range below the running minimum.
+    through the range below the running minimum. With the measured flow and
+    suction pressures, the pressure override caps each speed at its dP and
+    P_max ceiling (it may only lower a speed, never raise one).
     """
+    ceilings = list(limits.speed_max)
+    if flow_m3_s is not None and suction_bar is not None and math.isfinite(flow_m3_s):
+        if all(math.isfinite(v) for v in suction_bar):
+            ceilings = [min(c, p) for c, p in zip(ceilings, limits.pressure_ceilings(flow_m3_s, suction_bar), strict=True)]
+    proposed = [min(float(p), c) if math.isfinite(float(p)) else float(p) for p, c in zip(proposed, ceilings, strict=True)]
     out = []
     for k, (p, prev) in enumerate(zip(proposed, previous, strict=True)):
         if not running[k]:

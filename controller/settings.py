@@ -30,9 +30,14 @@ class PidSettings(Frozen):
 
     ``kc`` / ``ti_s`` left empty are computed by the SIMC rule from the
     exact linearisation: Kc = tau / (K (tau_c + theta)), Ti = min(tau, 4 (tau_c + theta)).
+    The closed-loop time constant tau_c defaults to the plant's own tau
+    (lambda tuning with lambda = tau, the usual choice for a flow loop whose
+    meter is noisy: a faster loop only feeds the noise to the pumps).
     """
 
-    closed_loop_time_constant_s: float = Field(12.0, gt=0.0, le=3600.0, description="SIMC tau_c [s]")
+    closed_loop_time_constant_s: float | None = Field(
+        None, gt=0.0, le=3600.0, description="SIMC tau_c [s]; None: the plant time constant"
+    )
     dead_time_s: float = Field(2.0, ge=0.0, le=600.0, description="effective delay theta: hold + drive [s]")
     kc: float | None = Field(None, gt=0.0, le=1000.0, description="proportional gain [-], None: SIMC")
     ti_s: float | None = Field(None, gt=0.0, le=36000.0, description="integral time [s], None: SIMC")

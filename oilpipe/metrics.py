@@ -60,10 +60,27 @@ def time_outside_band_s(error: Array, setpoint: Array, band_fraction: float, dt_
 
 
 def overshoot_pct(flow: Array, setpoint: Array) -> float:
-    """Largest excursion above the setpoint in percent of it, eq. (33); 0 if never above. [%]"""
+    """Largest excursion beyond the setpoint, in percent of it, eq. (33); 0 if never beyond. [%]
+
+    The setpoint is split into constant pieces. In each, "beyond" is in the
+    direction of the step that began it (upwards for the first piece) and
+    counts only once the flow has reached the setpoint, so the approach to a
+    lower setpoint is not an overshoot.
+    """
+    flow, setpoint = np.asarray(flow, dtype=float), np.asarray(setpoint, dtype=float)
     if len(flow) == 0:
         return 0.0
-    return float(max(0.0, np.max((flow - setpoint) / setpoint) * 100.0))
+    starts = [0, *(np.flatnonzero(np.diff(setpoint) != 0.0) + 1).tolist(), len(flow)]
+    worst = 0.0
+    for a, b in zip(starts[:-1], starts[1:], strict=True):
+        direction = 1.0 if a == 0 else float(np.sign(setpoint[a] - setpoint[a - 1]))
+        beyond = direction * (flow[a:b] - setpoint[a:b]) / setpoint[a:b]
+        reached = np.flatnonzero(beyond >= 0.0)
+        if a == 0:
+            reached = np.arange(b - a)  # the first piece has no step to approach from
+        if len(reached):
+            worst = max(worst, float(np.max(beyond[reached[0]:])) * 100.0)
+    return worst
 
 
 def settling_time_s(t_s: Array, error: Array, setpoint: Array, band_fraction: float, t_ref_s: float) -> float | None:

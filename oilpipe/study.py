@@ -217,7 +217,6 @@ def _true_discrete_pole(rec: RunRecord, t_s: float) -> float:
 def evaluate(rec: RunRecord) -> dict:
     """The metrics of one run (keys documented in the module docstring of oilpipe.metrics)."""
     sc, cfg = rec.scenario, rec.plant
-    lim = cfg.limits
     dt = sc.cycle_s
     t = rec.column("t_s")
     q = rec.column("flow_true_m3_s")
@@ -298,7 +297,9 @@ def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_ru
         n = rec.column(f"nps{k + 1}_speed_cmd")
         bad |= n > st.speed_max + tol
         bad |= op & (n > 0.0) & (n < st.speed_min - tol)
-        bad |= m.max_rate(n, 1.0) > lim.speed_rate_max_per_cycle + tol
+        # The rate limit binds a running drive; a stop command (setpoint 0) is the drive's own ramp-down.
+        both_on = np.concatenate([[False], (n[1:] > 0.0) & (n[:-1] > 0.0)])
+        bad |= both_on & (m.max_rate(n, 1.0) > lim.speed_rate_max_per_cycle + tol)
     return bad
 
 

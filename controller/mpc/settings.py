@@ -1,39 +1,141 @@
-"""Tuning of the adaptive-predictive controller; defaults are the study's (sections 5.2-5.4)."""
+"""Tuning of the adaptive-predictive controller; defaults are the study's (sections 5.2-5.4).
+
+Where the study gives a value it is the default (Q_f, R_f, lambda_f, the
+excitation threshold, H_p, H_u, Q_w, R_w). Everything the study does not
+give (the fault test, the covariance bounds, the soft-constraint penalties,
+the back-off margins, the fallback ladder) is documented with its reason in
+``docs/controller-design.md``.
+"""
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from oilpipe.config import Frozen
 
-__all__ = ["KalmanSettings", "RlsSettings", "MpcSettings", "AdaptiveMpcSettings"]
+__all__ = [
+    "KalmanSettings",
+    "RlsSettings",
+    "MpcSettings",
+    "LadderSettings",
+    "AdaptiveMpcSettings",
+]
 
 
 class KalmanSettings(Frozen):
+    """Kalman filter (22)-(25) on x = [dQ, d] and its innovation monitor."""
+
     process_noise_flow: float = Field(1e-6, gt=0.0, le=1.0, description="Q_f[0,0] [(m^3/s)^2]")
     process_noise_disturbance: float = Field(1e-7, gt=0.0, le=1.0, description="Q_f[1,1] [(m^3/s)^2]")
     measurement_noise: float = Field(2.5e-5, gt=0.0, le=1.0, description="R_f [(m^3/s)^2]")
+    initial_flow_variance: float = Field(2.5e-5, gt=0.0, le=1.0, description="P0[0,0] [(m^3/s)^2]")
+    initial_disturbance_variance: float = Field(1e-6, gt=0.0, le=1.0, description="P0[1,1] [(m^3/s)^2]")
+    outlier_gate: float = Field(
+        16.0, gt=1.0, le=1e6, description="one sample with NIS above this is not learned from (4 sigma) [-]"
+    )
+    nis_window: int = Field(30, ge=5, le=10000, description="cycles in the windowed NIS test [-]")
+    nis_window_probability: float = Field(
+        0.9999, gt=0.5, lt=1.0, description="chi-square quantile of the windowed NIS fault test [-]"
+    )
+    fault_reinit_cycles: int = Field(
+        30, ge=1, le=100000, description="a fault this long re-initialises the filter from the meter [cycles]"
+    )
+    viscosity_plausible_factor: float = Field(
+        4.0, gt=1.0, le=100.0, description="estimated viscosity outside nominal / f .. nominal * f = fault [-]"
+    )
 
 
 class RlsSettings(Frozen):
-    forgetting: float = Field(0.995, gt=0.5, le=1.0)
-    excitation_threshold_m3_s: float = Field(4e-3, ge=0.0, le=1.0)
+    """RLS (28)-(29) on the dynamics parameter a."""
+
+    forgetting: float = Field(0.995, gt=0.5, le=1.0, description="lambda_f [-]")
+    excitation_threshold_m3_s: float = Field(4e-3, ge=0.0, le=1.0, description="update only if |dQ_hat| above [m^3/s]")
+    initial_covariance: float = Field(10.0, gt=0.0, le=1e6, description="P0 of a [1/(m^3/s)^2]")
+    covariance_min: float = Field(1.0, gt=0.0, le=1e6, description="trace floor (keeps it able to track) [1/(m^3/s)^2]")
+    covariance_max: float = Field(1e3, gt=0.0, le=1e9, description="trace ceiling against wind-up [1/(m^3/s)^2]")
+    time_constant_factor: float = Field(
+        2.0, gt=1.0, le=100.0, description="plausible a: time constant within physics / f .. physics * f [-]"
+    )
+    max_step: float = Field(0.01, gt=0.0, le=1.0, description="largest credible change of a in one update [-]")
+
+    @model_validator(mode="after")
+    def _bounds(self) -> RlsSettings:
+        if self.covariance_min >= self.covariance_max:
+            raise ValueError("covariance_min must be below covariance_max")
+        return self
 
 
 class MpcSettings(Frozen):
+    """Design model, cost (26), constraints (27) and the QP."""
+
     prediction_horizon: int = Field(10, ge=1, le=200, description="H_p [cycles]")
     control_horizon: int = Field(3, ge=1, le=50, description="H_u [cycles]")
-    output_weight: float = Field(100.0, gt=0.0, description="Q_w")
-    move_weight: float = Field(50.0, gt=0.0, description="R_w")
+    output_weight: float = Field(100.0, gt=0.0, description="Q_w [1/(m^3/s)^2]")
+    move_weight: float = Field(50.0, gt=0.0, description="R_w per station [1/(speed)^2]")
+    split_weight: float = Field(
+        1e-3, ge=0.0, description="secondary term: squared distance of the rises from the target split [1/bar^2]"
+    )
+    target_split_weight: float = Field(
+        1.0, gt=0.0, description="split term of the steady-state target [1/bar^2]"
+    )
+    target_flow_penalty: float = Field(
+        1e4, gt=0.0, description="exact (L1) penalty on the steady flow error of the target [1/(m^3/s)]"
+    )
+    slack_penalty: float = Field(
+        1e3, gt=0.0, description="exact (L1) penalty on a pressure limit's slack, dynamic QP [1/bar]"
+    )
+    target_slack_penalty: float = Field(1e5, gt=0.0, description="the same in the steady-state target [1/bar]")
+    slack_quadratic: float = Field(
+        1e-2, ge=0.0, description="small quadratic slack weight: keeps the Hessian definite (DAQP) [1/bar^2]"
+    )
     solver: Literal["clarabel", "osqp", "daqp"] = "clarabel"
     design_model: Literal["exact", "study"] = Field(
         "exact", description="linearisation of (12) ('exact') or the study's formula (19) ('study')"
     )
+    input_hold: Literal["ramp", "zoh"] = Field(
+        "ramp", description="drives ramp the speed over the cycle ('ramp', exact) or step it ('zoh', the study)"
+    )
+    pressure_margin_bar: float = Field(0.3, ge=0.0, le=10.0, description="back-off from every pressure limit [bar]")
+    suction_margin_bar: float = Field(0.5, ge=0.0, le=10.0, description="back-off from the NPS-2 suction minimum [bar]")
+    pressure_rate_share: float = Field(
+        0.8, gt=0.0, le=1.0, description="share of the pressure-rate limit the plan may use (the clamp's) [-]"
+    )
+    pressure_bias_gain: float = Field(
+        0.2, ge=0.0, le=1.0, description="filter gain of measured-minus-model pressure bias (0: off) [-]"
+    )
+    pressure_bias_max_bar: float = Field(2.0, ge=0.0, le=50.0, description="largest pressure bias taken [bar]")
+    relinearise_viscosity_change: float = Field(
+        0.15, gt=0.0, le=10.0, description="re-linearise when the viscosity estimate moves by this fraction [-]"
+    )
+    unreachable_tolerance_m3_s: float = Field(
+        1e-3, gt=0.0, le=0.1, description="target flow this far from the setpoint = setpoint unreachable [m^3/s]"
+    )
+    unreachable_cycles: int = Field(3, ge=1, le=1000, description="cycles in a row to raise or clear it [-]")
+    track_local_band: float = Field(
+        0.1, gt=0.0, le=1.0, description="while tracking, flow outside setpoint * (1 +- band): local model [-]"
+    )
+
+    @model_validator(mode="after")
+    def _horizons(self) -> MpcSettings:
+        if self.control_horizon > self.prediction_horizon:
+            raise ValueError("control_horizon must not exceed prediction_horizon")
+        return self
+
+
+class LadderSettings(Frozen):
+    """Fallback ladder after a failed QP: shifted plan, hold, PID."""
+
+    hold_cycles: int = Field(3, ge=0, le=1000, description="cycles on 'hold last safe speeds' before the PID [-]")
+    estimator_fault_hold_cycles: int = Field(
+        2, ge=0, le=1000, description="cycles on hold with an estimator fault before the PID [-]"
+    )
+    solution_tolerance: float = Field(1e-5, gt=0.0, le=1e-1, description="residual allowed in the solution check")
 
 
 class AdaptiveMpcSettings(Frozen):
     kalman: KalmanSettings = KalmanSettings()
     rls: RlsSettings = RlsSettings()
     mpc: MpcSettings = MpcSettings()
+    ladder: LadderSettings = LadderSettings()

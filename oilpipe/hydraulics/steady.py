@@ -40,7 +40,7 @@ def bisect(fn, lo: float, hi: float, tol: float = 1e-12, max_iter: int = 200) ->
             lo, f_lo = mid, f_mid
         else:
             hi = mid
-        if hi - lo < tol:
+        if abs(hi - lo) < tol:
             break
     return 0.5 * (lo + hi)
 

@@ -1,0 +1,362 @@
+"""The transient plant: the study line solved by the method of characteristics.
+
+``MocPlant`` offers the same interface and the same outputs as
+:class:`plant_sim.model.LumpedPlant` (``step(speed_setpoints, dt_s)``,
+``set_viscosity``, ``set_running``, ``outputs``), so a controller cannot tell
+which model it drives. Inside it carries pressure waves: the numerics are in
+:mod:`plant_sim.moc`, this module wires the study line into them (NPS-1 fed
+from the supply tank, NPS-2 between the two sections, the tank farm at
+x = L), runs the drive ramps, sub-steps the control cycle and keeps the
+records a transient study needs (column-separation events, pressure
+envelope, volume balance).
+
+Initial state: from rest, the lumped model's static profile (flooring
+included) with no flow; with speeds given, the lumped profile for the given
+flow, which for a steady flow is the MOC's exact discrete steady state
+(see :mod:`plant_sim.moc`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from oilpipe.config import PlantConfig
+from oilpipe.hydraulics.friction import friction_gradient_array_pa_m
+from oilpipe.hydraulics.line import BAR, Line, Profile, flow_derivative_m3_s2
+from plant_sim.moc import (
+    DeliveryValve,
+    MocConfig,
+    MocGrid,
+    MocState,
+    PumpStationJunction,
+    build_grid,
+    line_pack_m3,
+    moc_step,
+    uniform_state,
+    vardy_brunone_k,
+)
+from plant_sim.model import PlantOutputs, ramp_speeds
+
+__all__ = ["ColumnSeparationEvent", "MocPlant", "lumped_profile_on_grid"]
+
+
+@dataclass(frozen=True)
+class ColumnSeparationEvent:
+    """Pressure at or below vapour pressure at one node, from ``start_s`` to ``end_s``.
+
+    ``end_s`` is None while the cavity is still open.
+    """
+
+    x_km: float
+    where: str
+    """``line``, ``<station> suction`` or ``tank farm``."""
+    start_s: float
+    end_s: float | None
+    max_volume_m3: float
+    """Largest vapour volume at the node (0 when cavities are only flagged). [m^3]"""
+    min_pressure_bar: float
+    """Lowest computed pressure (the vapour pressure under the DVCM). [bar]"""
+
+    @property
+    def duration_s(self) -> float | None:
+        return None if self.end_s is None else self.end_s - self.start_s
+
+
+def lumped_profile_on_grid(
+    line: Line, grid: MocGrid, flow_m3_s: float, flow_rate_m3_s2: float, speeds, viscosity_m2_s: float
+) -> NDArray[np.float64]:
+    """The lumped profile (9)-(10) at the MOC nodes, floored at atmospheric as the lumped model does. [Pa]
+
+    The same backward integration from the tank farm as
+    :func:`oilpipe.hydraulics.line.pressure_profile`, evaluated at the MOC
+    nodes with the exact z(x), so that a steady flow gives the MOC's
+    discrete steady state node by node. A station's suction node gets the
+    pressure before its rise.
+    """
+    p = line.pipeline
+    gradient = line.friction_gradient_pa_m(flow_m3_s, viscosity_m2_s) + p.density_kg_m3 / p.area_m2 * flow_rate_m3_s2
+    x, z = grid.x_m, grid.z_m
+    pressure = p.tank_pressure_bar * BAR + gradient * (p.length_m - x) + line.rho_g * (z[-1] - z)
+    rises = line.station_rises_pa(speeds, flow_m3_s)
+    for k in range(len(p.stations) - 1, -1, -1):
+        pressure[: grid.section_start[k]] -= rises[k]
+    return np.maximum(pressure, p.atmospheric_pressure_bar * BAR)
+
+
+class _Interp:
+    """Linear interpolation from the MOC nodes to fixed positions, section by section.
+
+    A position on a junction belongs to the section downstream (a station's
+    discharge side), as in the lumped profile.
+    """
+
+    def __init__(self, grid: MocGrid, bounds_m: list[float], x_m: NDArray[np.float64]):
+        x = np.atleast_1d(np.asarray(x_m, dtype=float))
+        sec = np.clip(np.searchsorted(np.asarray(bounds_m), x, side="right") - 1, 0, grid.n_sections - 1)
+        start = np.asarray(grid.section_start)[sec]
+        n = np.asarray(grid.reaches)[sec]
+        dx = (np.asarray(bounds_m)[sec + 1] - np.asarray(bounds_m)[sec]) / n
+        u = (x - np.asarray(bounds_m)[sec]) / dx
+        j = np.clip(np.floor(u + 1e-9).astype(int), 0, n - 1)
+        self.i0 = start + j
+        self.i1 = self.i0 + 1
+        self.w = np.clip(u - j, 0.0, 1.0)
+
+    def values(self, left: NDArray[np.float64], right: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        right = left if right is None else right
+        return (1.0 - self.w) * left[self.i0] + self.w * right[self.i1]
+
+
+class MocPlant:
+    """Transient plant: method of characteristics on the study line.
+
+    Parameters
+    ----------
+    config : PlantConfig
+        Line, drives, limits; ``pipeline.wave_speed_m_s`` sets the wave speed.
+    flow_m3_s : float
+        Initial flow. [m^3/s]
+    speeds : tuple of float or None
+        Initial station speeds; None starts from rest with every station
+        ready to run (as ``LumpedPlant``). [-]
+    moc : MocConfig or None
+        Grid and options; the defaults when None.
+    """
+
+    def __init__(
+        self,
+        config: PlantConfig,
+        flow_m3_s: float = 0.0,
+        speeds: tuple[float, ...] | None = None,
+        moc: MocConfig | None = None,
+    ):
+        self.config = config
+        self.moc = moc if moc is not None else MocConfig()
+        self.line = Line.from_config(config)
+        p = config.pipeline
+        self._bounds = [s.position_km * 1e3 for s in p.stations] + [p.length_m]
+        self.grid = build_grid(self._bounds, p.wave_speed_m_s, p.area_m2, p.density_kg_m3, p.elevation_m, self.moc)
+        n_st = len(p.stations)
+        self._speeds = tuple(float(v) for v in speeds) if speeds is not None else (0.0,) * n_st
+        self._running = tuple(s > 0.0 for s in self._speeds) if speeds is not None else (True,) * n_st
+        self._nu = p.viscosity_m2_s
+        self._time = 0.0
+        self._steps = 0
+        rho = p.density_kg_m3
+        self._stations = [
+            PumpStationJunction(
+                s.pump, rho, speed=self._speeds[k], suction_pressure_pa=p.inlet_pressure_bar * BAR if k == 0 else None
+            )
+            for k, s in enumerate(p.stations)
+        ]
+        self._valve = DeliveryValve(p.tank_pressure_bar * BAR)
+        self._junctions = [*self._stations, self._valve]
+        self._p_vapour = self.moc.vapour_pressure_bar * BAR
+        self._dvcm = self.moc.cavitation == "dvcm"
+
+        q0 = float(flow_m3_s)
+        dqdt = flow_derivative_m3_s2(self.line, q0, self._speeds, self._nu)
+        p0 = lumped_profile_on_grid(self.line, self.grid, q0, dqdt, self._speeds, self._nu)
+        self._state: MocState = uniform_state(p0, q0)
+
+        g = self.grid
+        self._line_nodes = np.ones(g.n_nodes, dtype=bool)
+        self._line_nodes[list(g.section_end[:-1])] = False  # station suctions are not line nodes
+        lim = config.limits
+        lo, hi = lim.line_pressure_min_from_km * 1e3, lim.line_pressure_min_to_km * 1e3
+        self._p_min_nodes = self._line_nodes & (g.x_m >= lo - 1e-6) & (g.x_m <= hi + 1e-6)
+        self._to_profile = _Interp(g, self._bounds, self.line.x_m)
+        self._to_route = _Interp(g, self._bounds, np.asarray(p.route_points_km, dtype=float) * 1e3)
+        self._to_meter = _Interp(g, self._bounds, np.array([p.flow_meter_position_km * 1e3]))
+        self._where = np.full(g.n_nodes, "line", dtype=object)
+        for k, e in enumerate(g.section_end[:-1]):
+            self._where[e] = f"{p.stations[k + 1].name} suction"
+        self._where[g.section_end[-1]] = "tank farm"
+
+        self._sep_active = np.zeros(g.n_nodes, dtype=bool)
+        self._sep_start = np.zeros(g.n_nodes)
+        self._sep_vmax = np.zeros(g.n_nodes)
+        self._sep_pmin = np.full(g.n_nodes, np.inf)
+        self._events: list[ColumnSeparationEvent] = []
+        self._p_env_min = self._state.p_pa.copy()
+        self._p_env_max = self._state.p_pa.copy()
+        self.volume_in_m3 = 0.0
+        """Volume that entered the line at NPS-1 since the start. [m^3]"""
+        self.volume_out_m3 = 0.0
+        """Volume delivered to the tank farm since the start. [m^3]"""
+        self._outputs = self._evaluate()
+
+    # Plant interface ------------------------------------------------------
+    @property
+    def outputs(self) -> PlantOutputs:
+        return self._outputs
+
+    def set_viscosity(self, viscosity_m2_s: float) -> None:
+        if not viscosity_m2_s > 0.0:
+            raise ValueError(f"viscosity must be positive, got {viscosity_m2_s}")
+        self._nu = float(viscosity_m2_s)
+
+    def set_running(self, station: int, running: bool) -> None:
+        r = list(self._running)
+        r[station] = bool(running)
+        self._running = tuple(r)
+
+    def step(self, speed_setpoints: tuple[float, ...], dt_s: float) -> PlantOutputs:
+        """Advance by ``dt_s`` with the drives ramping toward the setpoints.
+
+        The MOC runs on its own clock ``k * grid.dt_s``; a cycle that is not a
+        whole number of MOC steps leaves the remainder for the next call (the
+        state then lags the plant clock by less than one MOC step).
+        """
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be positive, got {dt_s}")
+        new_speeds = ramp_speeds(self._speeds, speed_setpoints, self._running, self.config.drives.accel_per_s * dt_s)
+        t0, t1 = self._time, self._time + dt_s
+        dt = self.grid.dt_s
+        n_target = int(math.floor(t1 / dt + 1e-9))
+        gradient = self._gradient()
+        brunone = self._brunone_k()
+        pv = self._p_vapour if self._dvcm else None
+        g = self.grid
+        i_in, i_out = g.section_start[0], g.section_end[-1]
+        for k in range(self._steps + 1, n_target + 1):
+            frac = (k * dt - t0) / dt_s
+            for st, n0, n1 in zip(self._stations, self._speeds, new_speeds, strict=True):
+                st.speed = n0 + frac * (n1 - n0)
+            old = self._state
+            new = moc_step(g, old, self._junctions, gradient, brunone, pv)
+            new = replace(new, t_s=k * dt)  # the clock from the step count, free of summed round-off
+            self.volume_in_m3 += 0.5 * dt * (old.q_dn_m3_s[i_in] + new.q_dn_m3_s[i_in])
+            self.volume_out_m3 += 0.5 * dt * (old.q_up_m3_s[i_out] + new.q_up_m3_s[i_out])
+            self._state = new
+            self._track(new)
+        self._steps = max(self._steps, n_target)
+        self._speeds = new_speeds
+        self._time = t1
+        self._outputs = self._evaluate()
+        return self._outputs
+
+    # Extra commands and records of the transient model --------------------
+    def set_delivery_valve(self, open_: bool) -> None:
+        """Open or shut (instantly) the delivery valve at the tank farm."""
+        self._valve.open = bool(open_)
+
+    @property
+    def state(self) -> MocState:
+        return self._state
+
+    @property
+    def time_s(self) -> float:
+        return self._time
+
+    @property
+    def cavitation_events(self) -> list[ColumnSeparationEvent]:
+        """Every column separation so far, closed ones first, then the ones still open (``end_s`` None)."""
+        open_ = [self._event(int(i), None) for i in np.flatnonzero(self._sep_active)]
+        return [*self._events, *open_]
+
+    def pressure_envelope_bar(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Positions [km] and lowest / highest pressure at each MOC node over every sub-step so far. [bar]"""
+        return self.grid.x_m / 1e3, self._p_env_min / BAR, self._p_env_max / BAR
+
+    def line_pack_m3(self) -> float:
+        """Volume stored by compressibility and in vapour cavities (reference 0 Pa). [m^3]"""
+        return line_pack_m3(self.grid, self._state)
+
+    # Internals ------------------------------------------------------------
+    def _gradient(self):
+        p = self.config.pipeline
+        nu, d, eps, rho = self._nu, p.diameter_m, p.roughness_m, p.density_kg_m3
+        tol = self.config.numerics.colebrook_tolerance
+
+        def gradient(q: NDArray[np.float64]) -> NDArray[np.float64]:
+            return friction_gradient_array_pa_m(q, nu, d, eps, rho, tol)
+
+        return gradient
+
+    def _brunone_k(self) -> float:
+        if self.moc.unsteady_friction != "brunone":
+            return 0.0
+        if self.moc.brunone_k is not None:
+            return self.moc.brunone_k
+        p = self.config.pipeline
+        q = float(np.mean(np.abs(self._state.q_dn_m3_s)))
+        return vardy_brunone_k(q * p.diameter_m / (p.area_m2 * self._nu))
+
+    def _track(self, s: MocState) -> None:
+        np.minimum(self._p_env_min, s.p_pa, out=self._p_env_min)
+        np.maximum(self._p_env_max, s.p_pa, out=self._p_env_max)
+        sep = s.cavity_m3 > 0.0 if self._dvcm else s.p_pa < self._p_vapour
+        if not (sep.any() or self._sep_active.any()):
+            return
+        started = sep & ~self._sep_active
+        ended = self._sep_active & ~sep
+        for i in np.flatnonzero(ended):
+            self._events.append(self._event(int(i), s.t_s))
+        self._sep_start[started] = s.t_s
+        self._sep_vmax[started] = 0.0
+        self._sep_pmin[started] = np.inf
+        np.maximum(self._sep_vmax, np.where(sep, s.cavity_m3, 0.0), out=self._sep_vmax)
+        np.minimum(self._sep_pmin, np.where(sep, s.p_pa, np.inf), out=self._sep_pmin)
+        self._sep_active = sep
+
+    def _event(self, i: int, end_s: float | None) -> ColumnSeparationEvent:
+        return ColumnSeparationEvent(
+            x_km=float(self.grid.x_m[i] / 1e3),
+            where=str(self._where[i]),
+            start_s=float(self._sep_start[i]),
+            end_s=end_s,
+            max_volume_m3=float(self._sep_vmax[i]),
+            min_pressure_bar=float(self._sep_pmin[i] / BAR),
+        )
+
+    def _evaluate(self) -> PlantOutputs:
+        g, s = self.grid, self._state
+        p = self.config.pipeline
+        pr = s.p_pa
+        suction = (p.inlet_pressure_bar * BAR, *(float(pr[e]) for e in g.section_end[:-1]))
+        discharge = tuple(float(pr[i]) for i in g.section_start)
+        on_line = self._to_profile.values(pr)
+        # The minimum over the MOC nodes catches wave fronts between profile nodes; the profile nodes
+        # in Line.p_min_mask add the exact ends of the masked stretch (190 km is not a MOC node).
+        masked = np.where(self._p_min_nodes, pr, np.inf)
+        masked_line = np.where(self.line.p_min_mask, on_line, np.inf)
+        i_min, j_min = int(np.argmin(masked)), int(np.argmin(masked_line))
+        if masked_line[j_min] < masked[i_min]:
+            min_pa, min_x_km = float(masked_line[j_min]), float(self.line.x_m[j_min] / 1e3)
+        else:
+            min_pa, min_x_km = float(masked[i_min]), float(g.x_m[i_min] / 1e3)
+        slack = bool(np.any(pr < p.atmospheric_pressure_bar * BAR) or np.any(s.cavity_m3 > 0.0))
+        max_bar = float(pr.max() / BAR)
+        prof = Profile(
+            x_km=self.line.x_m / 1e3,
+            pressure_bar=on_line / BAR,
+            suction_bar=tuple(v / BAR for v in suction),
+            discharge_bar=tuple(v / BAR for v in discharge),
+            floored=slack,
+            min_line_bar=min_pa / BAR,
+            min_line_x_km=min_x_km,
+            max_bar=max_bar,
+        )
+        flow = float(self._to_meter.values(s.q_dn_m3_s, s.q_up_m3_s)[0])
+        return PlantOutputs(
+            time_s=self._time,
+            flow_m3_s=flow,
+            speeds=self._speeds,
+            running=self._running,
+            suction_bar=prof.suction_bar,
+            discharge_bar=prof.discharge_bar,
+            route_pressure_bar=tuple(float(v) / BAR for v in self._to_route.values(pr)),
+            tank_pressure_bar=float(pr[g.section_end[-1]] / BAR),
+            min_line_bar=prof.min_line_bar,
+            min_line_x_km=prof.min_line_x_km,
+            max_pressure_bar=max_bar,
+            viscosity_m2_s=self._nu,
+            slack_line=slack,
+            profile=prof,
+        )
+
