@@ -187,7 +187,7 @@ class LimitsConfig(Frozen):
 
 class NumericsConfig(Frozen):
     profile_step_km: float = Field(1.0, gt=0.0, le=50.0, description="pressure-profile node spacing [km]")
-    substeps_per_cycle: int = Field(4, ge=1, le=1000, description="RK4 sub-steps per control cycle")
+    substeps_per_cycle: int = Field(2, ge=1, le=1000, description="RK4 sub-steps per control cycle")
     colebrook_tolerance: float = Field(1e-10, gt=0.0, le=1e-3)
 
 

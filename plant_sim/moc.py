@@ -100,6 +100,9 @@ class MocConfig(Frozen):
     vapour_pressure_bar: float = Field(
         0.3, ge=0.0, le=10.0, description="vapour pressure of the oil [bar abs] (assumed; the study gives none)"
     )
+    event_merge_gap_s: float = Field(
+        2.0, ge=0.0, le=3600.0, description="a node back at vapour pressure within this gap continues its event [s]"
+    )
 
 
 @dataclass(frozen=True)
@@ -384,9 +387,9 @@ class DeliveryValve:
     def solve(self, t_s, cp, b_up, cm, b_dn, cavity_m3, dt_s, p_vapour_pa) -> JunctionResult:
         if cp is None or b_up is None:
             raise ValueError("DeliveryValve is an outlet boundary")
-        if self.open and cavity_m3 <= 0.0:
+        if self.open:
+            # Open onto the tank (above vapour pressure): a pocket left from a closure is filled at once.
             return JunctionResult(self.pressure_pa, (cp - self.pressure_pa) / b_up, _NAN, _NAN)
-        # A cavity at the valve closes only once refilled, whatever the valve does.
         return _outlet_with_cavity(cp, b_up, 0.0, cavity_m3, dt_s, p_vapour_pa)
 
 
@@ -429,9 +432,14 @@ class PumpStationJunction:
     """A pump station: speed-driven pump curve, check valve and bypass.
 
     With ``suction_pressure_pa`` set it is the line inlet fed from a supply
-    tank (NPS-1); otherwise it joins two sections and its suction side can
-    cavitate (DVCM), so a station cannot pull its suction below vapour
-    pressure.
+    tank (NPS-1). Otherwise it joins two sections, and its suction cannot be
+    pulled below vapour pressure: there the pumps cavitate and their head
+    breaks down, so they pass no more than the liquid reaching them
+    (``q_dn = min(pump flow with suction at p_v, max(q_in, 0))``); when the
+    liquid recedes from the suction a vapour pocket opens there (DVCM) and
+    must refill before the liquid solution returns. If the discharge side
+    would fall below vapour pressure too, the bypass joins it to the same
+    pocket.
     """
 
     curve: PumpCurve
@@ -443,8 +451,28 @@ class PumpStationJunction:
         return station_pressure_rise_pa(self.speed, q, self.curve, self.density_kg_m3)
 
     def _fed(self, p_s: float, cm: float, b_dn: float) -> tuple[float, float]:
+        """Flow and discharge pressure with the suction held at ``p_s``."""
         q = station_flow_m3_s(cm - p_s, b_dn, self.speed, self.curve, self.density_kg_m3)
         return q, (p_s + self._rise(q) if q > 0.0 else cm)
+
+    def _liquid(self, cp: float, b_up: float, cm: float, b_dn: float) -> JunctionResult:
+        q = station_flow_m3_s(cm - cp, b_up + b_dn, self.speed, self.curve, self.density_kg_m3)
+        p_s = cp - b_up * q
+        return JunctionResult(p_s, q, p_s + self._rise(q) if q > 0.0 else cm, q, 0.0)
+
+    def _vapour(
+        self, cp: float, b_up: float, cm: float, b_dn: float, cavity_m3: float, dt_s: float, p_v: float
+    ) -> JunctionResult:
+        q_in = (cp - p_v) / b_up
+        q_pump, p_d = self._fed(p_v, cm, b_dn)
+        q_dn = min(q_pump, max(q_in, 0.0))
+        if q_dn < q_pump:
+            p_d = cm + b_dn * q_dn
+        if p_d < p_v:
+            # The discharge side recedes too: the bypass opens onto the same pocket, held at p_v.
+            q_dn, p_d = (p_v - cm) / b_dn, p_v
+        vol = cavity_m3 + dt_s * (q_dn - q_in)
+        return JunctionResult(p_v, q_in, p_d, q_dn, max(vol, 0.0) if cavity_m3 <= 0.0 else vol)
 
     def solve(self, t_s, cp, b_up, cm, b_dn, cavity_m3, dt_s, p_vapour_pa) -> JunctionResult:
         if cm is None or b_dn is None:
@@ -455,21 +483,19 @@ class PumpStationJunction:
         if cp is None or b_up is None:
             raise ValueError("a station between sections needs a section upstream")
         if cavity_m3 <= 0.0:
-            q = station_flow_m3_s(cm - cp, b_up + b_dn, self.speed, self.curve, self.density_kg_m3)
-            p_s = cp - b_up * q
-            if p_vapour_pa is None or p_s >= p_vapour_pa:
-                p_d = p_s + self._rise(q) if q > 0.0 else cm
-                return JunctionResult(p_s, q, p_d, q, 0.0)
+            liquid = self._liquid(cp, b_up, cm, b_dn)
+            if p_vapour_pa is None or liquid.p_up_pa >= p_vapour_pa:
+                return liquid
         if p_vapour_pa is None:
             raise ValueError("a suction cavity exists only under the DVCM (p_vapour_pa set)")
-        q_dn, p_d = self._fed(p_vapour_pa, cm, b_dn)
-        q_in = (cp - p_vapour_pa) / b_up
-        vol = cavity_m3 + dt_s * (q_dn - q_in)
-        if vol <= 0.0:
-            q = station_flow_m3_s(cm - cp, b_up + b_dn, self.speed, self.curve, self.density_kg_m3)
-            p_s = cp - b_up * q
-            return JunctionResult(p_s, q, p_s + self._rise(q) if q > 0.0 else cm, q, 0.0)
-        return JunctionResult(p_vapour_pa, q_in, p_d, q_dn, vol)
+        vapour = self._vapour(cp, b_up, cm, b_dn, cavity_m3, dt_s, p_vapour_pa)
+        if vapour.cavity_m3 > 0.0 or cavity_m3 <= 0.0:
+            return vapour
+        # The pocket has refilled: liquid again, unless the pumps still pull the suction down.
+        liquid = self._liquid(cp, b_up, cm, b_dn)
+        if liquid.p_up_pa >= p_vapour_pa:
+            return liquid
+        return vapour._replace(cavity_m3=0.0)
 
 
 def vardy_brunone_k(reynolds: float) -> float:

@@ -178,6 +178,10 @@ class MocPlant:
         self._where[g.section_end[-1]] = "tank farm"
 
         self._sep_active = np.zeros(g.n_nodes, dtype=bool)
+        self._sep_open = np.zeros(g.n_nodes, dtype=bool)
+        self._sep_end = np.zeros(g.n_nodes)
+        self._vapour_peak_m3 = 0.0
+        self._vapour_peak_t_s = 0.0
         self._sep_start = np.zeros(g.n_nodes)
         self._sep_vmax = np.zeros(g.n_nodes)
         self._sep_pmin = np.full(g.n_nodes, np.inf)
@@ -187,6 +191,7 @@ class MocPlant:
         self.volume_in_m3 = 0.0
         """Volume that entered the line at NPS-1 since the start. [m^3]"""
         self.volume_out_m3 = 0.0
+        self._q_out = q0
         """Volume delivered to the tank farm since the start. [m^3]"""
         self._outputs = self._evaluate()
 
@@ -223,6 +228,7 @@ class MocPlant:
         pv = self._p_vapour if self._dvcm else None
         g = self.grid
         i_in, i_out = g.section_start[0], g.section_end[-1]
+        q_out_old = self._q_out
         for k in range(self._steps + 1, n_target + 1):
             frac = (k * dt - t0) / dt_s
             for st, n0, n1 in zip(self._stations, self._speeds, new_speeds, strict=True):
@@ -231,9 +237,13 @@ class MocPlant:
             new = moc_step(g, old, self._junctions, gradient, brunone, pv)
             new = replace(new, t_s=k * dt)  # the clock from the step count, free of summed round-off
             self.volume_in_m3 += 0.5 * dt * (old.q_dn_m3_s[i_in] + new.q_dn_m3_s[i_in])
-            self.volume_out_m3 += 0.5 * dt * (old.q_up_m3_s[i_out] + new.q_up_m3_s[i_out])
+            # Through a shut valve nothing leaves, even while liquid still runs into a pocket at it.
+            q_out = float(new.q_up_m3_s[i_out]) if self._valve.open else 0.0
+            self.volume_out_m3 += 0.5 * dt * (q_out_old + q_out)
+            q_out_old = q_out
             self._state = new
             self._track(new)
+        self._q_out = q_out_old
         self._steps = max(self._steps, n_target)
         self._speeds = new_speeds
         self._time = t1
@@ -255,9 +265,39 @@ class MocPlant:
 
     @property
     def cavitation_events(self) -> list[ColumnSeparationEvent]:
-        """Every column separation so far, closed ones first, then the ones still open (``end_s`` None)."""
-        open_ = [self._event(int(i), None) for i in np.flatnonzero(self._sep_active)]
+        """Every column separation so far: closed ones in closing order, then the open ones (``end_s`` None).
+
+        A node that returns to vapour pressure within ``MocConfig.event_merge_gap_s``
+        continues its event.
+        """
+        open_ = [
+            self._event(int(i), None if self._sep_active[i] else float(self._sep_end[i]))
+            for i in np.flatnonzero(self._sep_open)
+        ]
         return [*self._events, *open_]
+
+    def column_separation_summary(self) -> dict[str, float | int | list[tuple[float, float]]]:
+        """Figures for a report: events, stretches that reached vapour pressure, peak vapour volume."""
+        ev = self.cavitation_events
+        x_km, p_min_bar, _ = self.pressure_envelope_bar()
+        hit = p_min_bar <= self.moc.vapour_pressure_bar + 1e-9
+        stretches: list[tuple[float, float]] = []
+        for i in np.flatnonzero(hit):
+            if stretches and i > 0 and hit[i - 1]:
+                stretches[-1] = (stretches[-1][0], float(x_km[i]))
+            else:
+                stretches.append((float(x_km[i]), float(x_km[i])))
+        return {
+            "events": len(ev),
+            "nodes": len({e.x_km for e in ev}),
+            "first_s": min((e.start_s for e in ev), default=math.nan),
+            "last_end_s": max((e.end_s if e.end_s is not None else self._time for e in ev), default=math.nan),
+            "longest_s": max(((e.end_s if e.end_s is not None else self._time) - e.start_s for e in ev), default=0.0),
+            "peak_vapour_m3": self._vapour_peak_m3,
+            "peak_vapour_t_s": self._vapour_peak_t_s,
+            "open_vapour_m3": float(np.sum(self._state.cavity_m3)),
+            "stretches_km": stretches,
+        }
 
     def pressure_envelope_bar(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Positions [km] and lowest / highest pressure at each MOC node over every sub-step so far. [bar]"""
@@ -290,16 +330,28 @@ class MocPlant:
     def _track(self, s: MocState) -> None:
         np.minimum(self._p_env_min, s.p_pa, out=self._p_env_min)
         np.maximum(self._p_env_max, s.p_pa, out=self._p_env_max)
-        sep = s.cavity_m3 > 0.0 if self._dvcm else s.p_pa < self._p_vapour
-        if not (sep.any() or self._sep_active.any()):
+        # A cavitating station suction sits at p_v with no pocket: the pressure flags it too.
+        if self._dvcm:
+            sep = (s.cavity_m3 > 0.0) | (s.p_pa <= self._p_vapour)
+        else:
+            sep = s.p_pa < self._p_vapour
+        if not (sep.any() or self._sep_open.any()):
             return
-        started = sep & ~self._sep_active
-        ended = self._sep_active & ~sep
-        for i in np.flatnonzero(ended):
-            self._events.append(self._event(int(i), s.t_s))
+        vol = float(np.sum(s.cavity_m3))
+        if vol > self._vapour_peak_m3:
+            self._vapour_peak_m3, self._vapour_peak_t_s = vol, s.t_s
+        # An event closes only after a gap of event_merge_gap_s, so DVCM chatter at a node is one event.
+        closing = self._sep_open & ~sep & self._sep_active
+        self._sep_end[closing] = s.t_s
+        expired = self._sep_open & ~sep & (s.t_s - self._sep_end > self.moc.event_merge_gap_s - 1e-9)
+        for i in np.flatnonzero(expired):
+            self._events.append(self._event(int(i), float(self._sep_end[i])))
+        self._sep_open[expired] = False
+        started = sep & ~self._sep_open
         self._sep_start[started] = s.t_s
         self._sep_vmax[started] = 0.0
         self._sep_pmin[started] = np.inf
+        self._sep_open |= sep
         np.maximum(self._sep_vmax, np.where(sep, s.cavity_m3, 0.0), out=self._sep_vmax)
         np.minimum(self._sep_pmin, np.where(sep, s.p_pa, np.inf), out=self._sep_pmin)
         self._sep_active = sep

@@ -45,6 +45,39 @@ def bisect(fn, lo: float, hi: float, tol: float = 1e-12, max_iter: int = 200) ->
     return 0.5 * (lo + hi)
 
 
+def illinois(fn, lo: float, hi: float, tol: float = 1e-12, max_iter: int = 100) -> float:
+    """Root of ``fn`` bracketed by [lo, hi]: regula falsi with the Illinois modification.
+
+    Superlinear on the smooth, monotone balance of (12), and it never leaves
+    the bracket, so it is as safe as bisection at a fraction of the calls.
+    """
+    f_lo, f_hi = fn(lo), fn(hi)
+    if f_lo == 0.0:
+        return lo
+    if f_hi == 0.0:
+        return hi
+    side = 0
+    x = lo
+    for _ in range(max_iter):
+        x = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+        fx = fn(x)
+        if fx == 0.0 or abs(hi - lo) < tol:
+            return x
+        if (fx > 0.0) == (f_hi > 0.0):
+            hi, f_hi = x, fx
+            if side == -1:
+                f_lo *= 0.5
+            side = -1
+        else:
+            lo, f_lo = x, fx
+            if side == 1:
+                f_hi *= 0.5
+            side = 1
+        if abs(hi - lo) < tol or abs(fx) < 1e-9:
+            return x
+    return x
+
+
 def steady_flow(line: Line, speeds, viscosity_m2_s: float) -> float:
     """Flow at which (12) is in balance for fixed speeds; 0 if the pumps cannot open the check valve. [m^3/s]"""
     if driving_pressure_pa(line, 0.0, speeds, viscosity_m2_s) <= 0.0:
@@ -56,7 +89,7 @@ def steady_flow(line: Line, speeds, viscosity_m2_s: float) -> float:
     ) + 1e-3
     while driving_pressure_pa(line, q_hi, speeds, viscosity_m2_s) > 0.0:
         q_hi *= 2.0
-    return bisect(lambda q: driving_pressure_pa(line, q, speeds, viscosity_m2_s), 0.0, q_hi)
+    return illinois(lambda q: driving_pressure_pa(line, q, speeds, viscosity_m2_s), 0.0, q_hi)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,39 @@
+# syntax=docker/dockerfile:1
+# One image for both roles: `oilpipe plant` and `oilpipe controller`.
+# Config, users and certificates are mounted at run time (/etc/oilpipe, /var/lib/oilpipe/pki),
+# never baked in.
+
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+ARG OILPIPE_VERSION=0.1.0
+
+FROM ${PYTHON_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY oilpipe ./oilpipe
+COPY controller ./controller
+COPY plant_sim ./plant_sim
+# Wheels for the project and every dependency; the final stage installs from them with no compiler.
+RUN pip wheel --wheel-dir /wheels .
+
+FROM ${PYTHON_IMAGE}
+ARG OILPIPE_VERSION
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
+    OILPIPE_CONFIG_DIR=/etc/oilpipe \
+    MPLCONFIGDIR=/tmp/matplotlib
+COPY --from=build /wheels /wheels
+RUN pip install --no-index --find-links=/wheels "oilpipe==${OILPIPE_VERSION}" \
+    && rm -rf /wheels \
+    && useradd --system --uid 10001 --user-group --home-dir /var/lib/oilpipe --create-home oilpipe \
+    && mkdir -p /etc/oilpipe /var/lib/oilpipe/pki /var/lib/oilpipe/data \
+    && chown -R oilpipe:oilpipe /var/lib/oilpipe
+USER 10001:10001
+WORKDIR /var/lib/oilpipe
+VOLUME ["/var/lib/oilpipe/data", "/var/lib/oilpipe/pki"]
+# 4840 dispatch OPC UA (controller), 5020 Modbus TCP and 4841 OPC UA (plant), 9100 metrics + health (controller)
+EXPOSE 4840 4841 5020 9100
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:9100/health', timeout=2).status == 200 else 1)"]
+ENTRYPOINT ["oilpipe"]
+CMD ["controller", "--config", "/etc/oilpipe/service.toml"]

@@ -1,0 +1,164 @@
+"""The constrained two-station MPC: cost (26), constraints (27) and (1)-(3), one QP per cycle.
+
+``TwoStationMpc.solve`` composes the builders of ``controller.mpc.qp``:
+
+- cost: Q_w sum (q_i - q_s)^2 + R_w sum |du_j|^2 (26), plus a small term
+  that keeps the rises near the steady target's split (the split is
+  otherwise free: two inputs, one output);
+- hard: 0.5 <= n <= 1.1 and |du| <= 0.02 per cycle;
+- soft, one slack per group with an exact L1 penalty: NPS-2 suction
+  minimum, line P_min, P_max at both discharges and the line nodes, station
+  dP, and the discharge-pressure rate of each station, over the horizon.
+
+The result is an ``MpcSolution``; a failed or unchecked solve has
+``ok = False`` and is never applied (the ladder decides what is).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.mpc.design_model import DesignModel, PressureMap
+from controller.mpc.qp import (
+    QpData,
+    RiseLinearisation,
+    assemble,
+    move_bounds,
+    move_cost,
+    output_cost,
+    predict,
+    pressure_rows,
+    rate_rows,
+    solve_qp,
+    speed_bound_rows,
+    split_cost,
+)
+from controller.mpc.settings import MpcSettings
+
+__all__ = ["MpcSolution", "TwoStationMpc"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    """One cycle's optimisation result. Speeds absolute [-], flows [m^3/s]."""
+
+    ok: bool
+    speeds: tuple[float, ...]
+    """First move (before the safety clamp); the applied speeds if not ok."""
+    plan: Array
+    """(H_u, n_u) commanded speeds over the control horizon."""
+    status: str
+    cost: float
+    slack: dict[str, float]
+    """Slack of each soft-constraint group: how far the plan pushes that limit. [bar]"""
+    iterations: int
+    solve_ms: float
+    predicted_flow_m3_s: Array = field(default_factory=lambda: np.zeros(0))
+    n_rows: int = 0
+
+    @property
+    def slack_max(self) -> float:
+        return max(self.slack.values(), default=0.0)
+
+
+class TwoStationMpc:
+    """Builds and solves the MPC's QP for the design model of the present cycle.
+
+    Parameters
+    ----------
+    pmap : PressureMap
+        Pressure rows with backed-off limits.
+    settings : MpcSettings
+    speed_min, speed_max : sequence of float
+        Running range of each station. [-]
+    rate_per_cycle : float
+        Hard |du| limit. [-]
+    pressure_step_bar : float
+        Allowed discharge-pressure change per cycle (limit * cycle * share). [bar]
+    tolerance : float
+        Residual allowed by the solution check.
+    """
+
+    def __init__(self, pmap: PressureMap, settings: MpcSettings, speed_min, speed_max, rate_per_cycle: float,
+                 pressure_step_bar: float, tolerance: float):
+        self.pmap = pmap
+        self.s = settings
+        self.speed_min = np.asarray(speed_min, dtype=float)
+        self.speed_max = np.asarray(speed_max, dtype=float)
+        self.rate = float(rate_per_cycle)
+        self.pressure_step_bar = float(pressure_step_bar)
+        self.tolerance = float(tolerance)
+        self.last_data: QpData | None = None
+
+    def build(self, model: DesignModel, dq0: float, d: float, q_now: float, speeds_now, applied,
+              target_dq: float, target_speeds, lin: RiseLinearisation, bias_bar: dict[str, float]) -> QpData:
+        """The QP of this cycle (exposed so tests can inspect and perturb it)."""
+        s = self.s
+        hp, hu = s.prediction_horizon, s.control_horizon
+        n_u = len(model.speeds)
+        pred = predict(model, dq0, d, speeds_now, applied, hp, hu)
+        spread = float(np.max(lin.gain_bar)) * self.rate * hu + 1.0
+        rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
+        discharge = [r for r in rows if r.name.endswith("_discharge")]
+        groups = sorted({r.group for r in rows}) + [f"rate_{r.name}" for r in discharge]
+        n_moves = n_u * hu
+        nz = n_moves + len(groups)
+        slack_cols = {g: n_moves + j for j, g in enumerate(groups)}
+        costs = [
+            output_cost(pred, s.output_weight, target_dq, nz),
+            move_cost(n_moves, s.move_weight, nz),
+            split_cost(pred, s.split_weight, target_speeds, lin.gain_bar, nz),
+        ]
+        cons = [
+            speed_bound_rows(pred, self.speed_min, self.speed_max, self.rate),
+            pressure_rows(pred, model.flow_m3_s, rows, lin, bias_bar, slack_cols, nz),
+            rate_rows(pred, model.flow_m3_s, q_now, discharge, lin, self.pressure_step_bar, slack_cols, nz),
+        ]
+        lb_u, ub_u = move_bounds(n_u, hu, self.rate)
+        lb = np.concatenate([lb_u, np.zeros(len(groups))])
+        ub = np.concatenate([ub_u, np.full(len(groups), math.inf)])
+        data = assemble(costs, cons, lb, ub, n_moves, groups, s.slack_penalty, s.slack_quadratic)
+        data.prediction = pred
+        return data
+
+    def solve(self, model: DesignModel, dq0: float, d: float, q_now: float, speeds_now, applied,
+              target_dq: float, target_speeds, lin: RiseLinearisation, bias_bar: dict[str, float],
+              data: QpData | None = None) -> MpcSolution:
+        """Build (unless ``data`` is given) and solve this cycle's QP.
+
+        Parameters
+        ----------
+        dq0, d : float
+            Filter estimates: flow deviation from Q_lin and disturbance. [m^3/s]
+        q_now : float
+            Estimated absolute flow now. [m^3/s]
+        speeds_now, applied : sequence of float
+            Actual speeds, and the speeds commanded last cycle (the base of the moves). [-]
+        target_dq : float
+            Steady target flow minus Q_lin. [m^3/s]
+        target_speeds : sequence of float
+            Steady target speeds (the split the secondary term keeps). [-]
+        """
+        data = data if data is not None else self.build(model, dq0, d, q_now, speeds_now, applied, target_dq,
+                                                        target_speeds, lin, bias_bar)
+        self.last_data = data
+        n_u = len(model.speeds)
+        hu = self.s.control_horizon
+        res = solve_qp(data, self.s.solver, self.tolerance)
+        applied = np.asarray(applied, dtype=float)
+        if not res.ok:
+            return MpcSolution(False, tuple(applied), np.tile(applied, (hu, 1)), res.status, math.nan, {},
+                               res.iterations, res.solve_ms, n_rows=data.G.shape[0])
+        du = res.x[: n_u * hu].reshape(hu, n_u)
+        plan = applied + np.cumsum(du, axis=0)
+        slack = {g: float(v) for g, v in zip(data.slack_names, res.x[n_u * hu:], strict=True)}
+        pred = data.prediction
+        flow = (model.flow_m3_s + pred.q_free + pred.Phi @ res.x[: n_u * hu]) if pred is not None else np.zeros(0)
+        return MpcSolution(True, tuple(float(v) for v in plan[0]), plan, "solved", res.cost, slack,
+                           res.iterations, res.solve_ms, flow, data.G.shape[0])

@@ -1,0 +1,389 @@
+"""Small builders for the MPC's quadratic programs, and one checked solve.
+
+Every builder returns plain arrays over the decision vector
+z = [dU (n_u * H_u), slacks]: cost terms as (P, q) with the cost
+1/2 z^T P z + q^T z, constraints as rows G z <= h. They are composed by
+``controller.mpc.mpc`` and are tested one by one.
+
+Flow predictions are affine in dU: q = q_free + Phi dU (``Prediction``).
+Speeds at the sample instants are S_i = S_free_i + M_i dU. Pressures are
+affine in the rises (``PressureMap``), and the rises are linearised in the
+speeds and the flow around the current point, r_k = r_k0 + G_k (S_k - n_k0)
+- H (Q - Q0) with G_k = 2 rho g a0 n_k0 and H = 2 rho g a1 Q0.
+
+Soft constraints carry one slack per group (shared over the horizon: an L-inf
+penalty per group) with an exact L1 penalty, so the QP is always feasible and
+the slack is zero whenever the limits can be met.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import qpsolvers
+from numpy.typing import NDArray
+
+from controller.mpc.design_model import DesignModel, PressureRow
+
+__all__ = [
+    "Prediction",
+    "predict",
+    "speed_bound_rows",
+    "move_bounds",
+    "output_cost",
+    "move_cost",
+    "split_cost",
+    "soft_rows",
+    "RiseLinearisation",
+    "pressure_rows",
+    "rate_rows",
+    "QpData",
+    "QpResult",
+    "assemble",
+    "solve_qp",
+    "check_solution",
+    "unconstrained_solution",
+]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Affine predictions over the horizon: q = q_free + Phi dU, S_i = S_free[i] + M[i] dU."""
+
+    q_free: Array
+    """Flow deviation dQ(k+i), i = 1..H_p, with dU = 0. [m^3/s]"""
+    Phi: Array
+    """(H_p, n_u H_u) [m^3/s per unit speed]"""
+    S_free: Array
+    """(H_p + 1, n_u) absolute speeds at k+i, i = 0..H_p, with dU = 0. [-]"""
+    M: Array
+    """(H_p + 1, n_u, n_u H_u) speed sensitivities. [-]"""
+    horizon: int
+    control_horizon: int
+
+
+def predict(model: DesignModel, dq0: float, d: float, speeds_now, applied, horizon: int,
+            control_horizon: int) -> Prediction:
+    """Predictions of the design model over H_p cycles for moves dU over H_u cycles.
+
+    Parameters
+    ----------
+    dq0 : float
+        Flow deviation from Q_lin now (the filter's estimate). [m^3/s]
+    d : float
+        Disturbance estimate. [m^3/s]
+    speeds_now : sequence of float
+        Actual speeds now: the start of this cycle's ramp. [-]
+    applied : sequence of float
+        Speeds commanded last cycle: the base of the increments. [-]
+    """
+    n_u = len(model.speeds)
+    nz = n_u * control_horizon
+    n_lin = np.asarray(model.speeds, dtype=float)
+    S_free = np.empty((horizon + 1, n_u))
+    M = np.zeros((horizon + 1, n_u, nz))
+    S_free[0] = np.asarray(speeds_now, dtype=float)
+    S_free[1:] = np.asarray(applied, dtype=float)
+    for i in range(1, horizon + 1):
+        # S_i = u(k+i-1) = applied + sum of the moves made so far (the last move is held after H_u).
+        for j in range(min(i, control_horizon)):
+            M[i, :, j * n_u:(j + 1) * n_u] = np.eye(n_u)
+    a, b_old, b_new, c = model.a, model.b_old, model.b_new, model.c
+    q_free = np.empty(horizon)
+    Phi = np.zeros((horizon, nz))
+    q, row = float(dq0), np.zeros(nz)
+    for i in range(1, horizon + 1):
+        q = a * q + b_old @ (S_free[i - 1] - n_lin) + b_new @ (S_free[i] - n_lin) + c + d
+        row = a * row + b_old @ M[i - 1] + b_new @ M[i]
+        q_free[i - 1] = q
+        Phi[i - 1] = row
+    return Prediction(q_free, Phi, S_free, M, horizon, control_horizon)
+
+
+def speed_bound_rows(pred: Prediction, lower, upper, rate: float) -> tuple[Array, Array]:
+    """Hard rows lower <= S_i <= upper for the commanded speeds S_1..S_Hu (G dU <= h). [-]
+
+    A bound that the moves cannot reach from the present speed in time
+    (after a take-over outside the range) is relaxed to what the rate
+    limit allows, so the hard part of the QP stays feasible; the clamp
+    does the rest.
+    """
+    rows, rhs = [], []
+    lower = np.asarray(lower, dtype=float)
+    upper = np.asarray(upper, dtype=float)
+    for i in range(1, pred.control_horizon + 1):
+        M, s = pred.M[i], pred.S_free[i]
+        reach = i * rate
+        rows += [M, -M]
+        rhs += [np.maximum(upper, s - reach) - s, s - np.minimum(lower, s + reach)]
+    return np.vstack(rows), np.concatenate(rhs)
+
+
+def move_bounds(n_u: int, control_horizon: int, rate: float) -> tuple[Array, Array]:
+    """Hard box on the moves, |du| <= rate per cycle (27). [-]"""
+    return np.full(n_u * control_horizon, -rate), np.full(n_u * control_horizon, rate)
+
+
+def output_cost(pred: Prediction, weight: float, target_dq: float, nz: int) -> tuple[Array, Array]:
+    """sum_i Q_w (q_i - target)^2 over the prediction horizon (26). Returns (P, q) over nz variables."""
+    P = np.zeros((nz, nz))
+    q = np.zeros(nz)
+    k = pred.Phi.shape[1]
+    e = pred.q_free - target_dq
+    P[:k, :k] = 2.0 * weight * pred.Phi.T @ pred.Phi
+    q[:k] = 2.0 * weight * pred.Phi.T @ e
+    return P, q
+
+
+def move_cost(n_moves: int, weight: float, nz: int) -> tuple[Array, Array]:
+    """sum_j R_w |du_j|^2 (26), per station."""
+    P = np.zeros((nz, nz))
+    P[:n_moves, :n_moves] = 2.0 * weight * np.eye(n_moves)
+    return P, np.zeros(nz)
+
+
+def split_cost(pred: Prediction, weight: float, target_speeds, rise_gain_bar, nz: int) -> tuple[Array, Array]:
+    """Secondary term sum_i w |G (S_i - n_target)|^2, the rises' distance from the target split. [bar^2]
+
+    ``rise_gain_bar`` is d r_k / d n_k in bar, so the term is in squared bar
+    of station rise and the two stations are weighted by what they do to the
+    pressures.
+    """
+    P = np.zeros((nz, nz))
+    q = np.zeros(nz)
+    if weight == 0.0:
+        return P, q
+    k = pred.M.shape[2]
+    g = np.diag(np.asarray(rise_gain_bar, dtype=float))
+    tgt = np.asarray(target_speeds, dtype=float)
+    for i in range(1, pred.horizon + 1):
+        E = g @ pred.M[i]
+        e = g @ (pred.S_free[i] - tgt)
+        P[:k, :k] += 2.0 * weight * E.T @ E
+        q[:k] += 2.0 * weight * E.T @ e
+    return P, q
+
+
+def soft_rows(E: Array, e: Array, lower: Array, upper: Array, slack_col: int, nz: int) -> tuple[Array, Array]:
+    """Rows lower - s <= E z + e <= upper + s for one slack column; infinite limits are dropped."""
+    rows, rhs = [], []
+    for r in range(E.shape[0]):
+        if math.isfinite(upper[r]):
+            row = np.zeros(nz)
+            row[: E.shape[1]] = E[r]
+            row[slack_col] = -1.0
+            rows.append(row)
+            rhs.append(upper[r] - e[r])
+        if math.isfinite(lower[r]):
+            row = np.zeros(nz)
+            row[: E.shape[1]] = -E[r]
+            row[slack_col] = -1.0
+            rows.append(row)
+            rhs.append(e[r] - lower[r])
+    if not rows:
+        return np.zeros((0, nz)), np.zeros(0)
+    return np.vstack(rows), np.asarray(rhs)
+
+
+@dataclass(frozen=True)
+class RiseLinearisation:
+    """Station rises linearised at (n0, Q0): r_k = r0_k + G_k (n_k - n0_k) - H (Q - Q0). [bar]"""
+
+    speeds: Array
+    flow_m3_s: float
+    rise_bar: Array
+    gain_bar: Array
+    """G_k = 2 rho g a0 n0_k. [bar per unit speed]"""
+    flow_slope_bar: Array
+    """H_k = 2 rho g a1 Q0. [bar per m^3/s]"""
+
+    @classmethod
+    def at(cls, line, speeds, flow_m3_s: float) -> RiseLinearisation:
+        p = line.pipeline
+        n = np.asarray(speeds, dtype=float)
+        rho_g_bar = line.rho_g / 1e5
+        a0 = np.array([s.pump.a0_m for s in p.stations])
+        a1 = np.array([s.pump.a1_s2_m5 for s in p.stations])
+        rise = rho_g_bar * (a0 * n * n - a1 * flow_m3_s * flow_m3_s)
+        return cls(n, float(flow_m3_s), rise, 2.0 * rho_g_bar * a0 * n, 2.0 * rho_g_bar * a1 * flow_m3_s)
+
+    def rises(self, speeds_expr: tuple[Array, Array], flow_expr: tuple[Array, Array]) -> list[tuple[Array, Array]]:
+        """Affine expressions (E, e) of each rise from affine expressions of the speeds and the flow.
+
+        ``speeds_expr`` is (E_n (n_u, k), e_n (n_u,)), absolute speeds;
+        ``flow_expr`` is (E_q (k,), e_q), absolute flow.
+        """
+        E_n, e_n = speeds_expr
+        E_q, e_q = flow_expr
+        out = []
+        for j in range(self.rise_bar.size):
+            E = self.gain_bar[j] * E_n[j] - self.flow_slope_bar[j] * E_q
+            e = self.rise_bar[j] + self.gain_bar[j] * (e_n[j] - self.speeds[j]) - self.flow_slope_bar[j] * (
+                e_q - self.flow_m3_s)
+            out.append((E, e))
+        return out
+
+
+def _pressure_expr(row: PressureRow, r1: tuple[Array, Array], r2: tuple[Array, Array], bias: float) -> tuple[Array, float]:
+    return row.alpha * r1[0] + row.beta * r2[0], row.const_bar + bias + row.alpha * r1[1] + row.beta * r2[1]
+
+
+def pressure_rows(pred: Prediction, q_lin: float, rows: list[PressureRow], lin: RiseLinearisation,
+                  bias_bar: dict[str, float], slack_cols: dict[str, int], nz: int) -> tuple[Array, Array]:
+    """Soft pressure limits of every selected row at every predicted instant k+1..k+H_p (27), (1)-(3)."""
+    k = pred.Phi.shape[1]
+    G_all, h_all = [], []
+    for i in range(1, pred.horizon + 1):
+        speeds = (pred.M[i], pred.S_free[i])
+        flow = (pred.Phi[i - 1], q_lin + pred.q_free[i - 1])
+        r1, r2 = lin.rises(speeds, flow)
+        E = np.zeros((len(rows), k))
+        e = np.zeros(len(rows))
+        lo = np.zeros(len(rows))
+        hi = np.zeros(len(rows))
+        for j, row in enumerate(rows):
+            E[j], e[j] = _pressure_expr(row, r1, r2, bias_bar.get(row.name, 0.0))
+            lo[j], hi[j] = row.lower_bar, row.upper_bar
+        for group in sorted({r.group for r in rows}):
+            idx = [j for j, r in enumerate(rows) if r.group == group]
+            G, h = soft_rows(E[idx], e[idx], lo[idx], hi[idx], slack_cols[group], nz)
+            G_all.append(G)
+            h_all.append(h)
+    return np.vstack(G_all), np.concatenate(h_all)
+
+
+def rate_rows(pred: Prediction, q_lin: float, q_now: float, rows: list[PressureRow], lin: RiseLinearisation,
+              max_step_bar: float, slack_cols: dict[str, int], nz: int) -> tuple[Array, Array]:
+    """Soft |P(k+i) - P(k+i-1)| <= max_step for the discharge rows, i = 1..H_p. [bar per cycle]
+
+    P(k) is the model value now (a bias cancels in the difference).
+    """
+    k = pred.Phi.shape[1]
+    prev = None
+    G_all, h_all = [], []
+    zeros = np.zeros((len(lin.speeds), k))
+    for i in range(0, pred.horizon + 1):
+        if i == 0:
+            speeds, flow = (zeros, pred.S_free[0]), (np.zeros(k), q_now)
+        else:
+            speeds, flow = (pred.M[i], pred.S_free[i]), (pred.Phi[i - 1], q_lin + pred.q_free[i - 1])
+        r1, r2 = lin.rises(speeds, flow)
+        cur = [_pressure_expr(row, r1, r2, 0.0) for row in rows]
+        if prev is not None:
+            for row, (Ec, ec), (Ep, ep) in zip(rows, cur, prev, strict=True):
+                E = (Ec - Ep)[None, :]
+                e = np.array([ec - ep])
+                G, h = soft_rows(E, e, np.array([-max_step_bar]), np.array([max_step_bar]),
+                                 slack_cols[f"rate_{row.name}"], nz)
+                G_all.append(G)
+                h_all.append(h)
+        prev = cur
+    return np.vstack(G_all), np.concatenate(h_all)
+
+
+@dataclass
+class QpData:
+    """A QP min 1/2 z^T P z + q^T z s.t. G z <= h, lb <= z <= ub, with the names of its slack columns."""
+
+    P: Array
+    q: Array
+    G: Array
+    h: Array
+    lb: Array
+    ub: Array
+    n_moves: int
+    slack_names: list[str] = field(default_factory=list)
+    prediction: Prediction | None = None
+    """The flow prediction the QP was built on (dynamic MPC only)."""
+
+
+@dataclass(frozen=True)
+class QpResult:
+    """Outcome of one solve: the solution only counts if ``ok`` (solved and checked)."""
+
+    ok: bool
+    status: str
+    """``solved`` or the reason it is not (the backend's status, ``check_failed: ...``, ``exception: ...``)."""
+    x: Array | None
+    cost: float
+    iterations: int
+    """Backend iterations; -1 where qpsolvers does not pass them on (Clarabel, DAQP)."""
+    solve_ms: float
+    """Wall time of the backend call through qpsolvers, conversion included. [ms]"""
+
+
+def assemble(cost_terms: list[tuple[Array, Array]], constraints: list[tuple[Array, Array]], lb: Array,
+             ub: Array, n_moves: int, slack_names: list[str], slack_penalty: float | list[float],
+             slack_quadratic: float) -> QpData:
+    """Sum the cost terms, add the exact penalty on the slacks, stack the constraints."""
+    nz = lb.size
+    P = np.zeros((nz, nz))
+    q = np.zeros(nz)
+    for Pi, qi in cost_terms:
+        P += Pi
+        q += qi
+    pen = np.broadcast_to(np.asarray(slack_penalty, dtype=float), (len(slack_names),))
+    for j in range(len(slack_names)):
+        col = n_moves + j
+        q[col] += pen[j]
+        P[col, col] += 2.0 * slack_quadratic
+    P = 0.5 * (P + P.T)
+    G = np.vstack([c[0] for c in constraints]) if constraints else np.zeros((0, nz))
+    h = np.concatenate([c[1] for c in constraints]) if constraints else np.zeros(0)
+    return QpData(P, q, G, h, lb, ub, n_moves, list(slack_names))
+
+
+def solve_qp(data: QpData, solver: str, tolerance: float) -> QpResult:
+    """Solve through qpsolvers; any status but solved, or a solution that fails the check, is a failure."""
+    problem = qpsolvers.Problem(data.P, data.q, data.G, data.h, None, None, data.lb, data.ub)
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a failed status is reported through QpResult, not a warning
+            sol = qpsolvers.solve_problem(problem, solver=solver)
+    except Exception as exc:  # noqa: BLE001 - any backend error is a failed solve, handled by the ladder
+        return QpResult(False, f"exception: {type(exc).__name__}", None, math.nan, -1,
+                        (time.perf_counter() - t0) * 1e3)
+    solve_ms = (time.perf_counter() - t0) * 1e3
+    iterations = -1
+    extras = getattr(sol, "extras", None) or {}
+    info = extras.get("info")
+    if info is not None and hasattr(info, "iter"):
+        iterations = int(info.iter)
+    if not sol.found or sol.x is None:
+        status = str(extras.get("status", getattr(info, "status", "not solved")))
+        return QpResult(False, f"failed: {status}", None, math.nan, iterations, solve_ms)
+    x = np.asarray(sol.x, dtype=float)
+    reason = check_solution(data, x, tolerance)
+    if reason is not None:
+        return QpResult(False, f"check_failed: {reason}", None, math.nan, iterations, solve_ms)
+    cost = float(0.5 * x @ data.P @ x + data.q @ x)
+    return QpResult(True, "solved", x, cost, iterations, solve_ms)
+
+
+def check_solution(data: QpData, x: Array, tolerance: float) -> str | None:
+    """Why x is not an acceptable solution of the QP, or None. Never trust a solver's word alone."""
+    if x.shape != data.q.shape:
+        return "wrong size"
+    if not np.all(np.isfinite(x)):
+        return "not finite"
+    if np.any(x < data.lb - tolerance) or np.any(x > data.ub + tolerance):
+        return "bounds"
+    if data.G.shape[0]:
+        viol = data.G @ x - data.h
+        scale = tolerance * (1.0 + np.abs(data.h))
+        if np.any(viol > scale):
+            return f"constraint residual {float(viol.max()):.3g}"
+    return None
+
+
+def unconstrained_solution(data: QpData) -> Array:
+    """Minimiser of the cost alone over the moves (slacks at zero): -P^-1 q, by a linear solve."""
+    k = data.n_moves
+    return np.linalg.solve(data.P[:k, :k], -data.q[:k])

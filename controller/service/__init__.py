@@ -1,0 +1,1 @@
+"""The controller service: asyncio shell around the control core (I/O, cycle, historian, dispatch)."""

@@ -1,0 +1,69 @@
+# Plant simulator + controller on a private network; the dispatch OPC UA port is the
+# only one published. `docker compose -f deploy/compose.yaml up` (add `--profile monitoring`
+# for Prometheus). Config is mounted read-only from ../config; the historian and the PKI
+# live in named volumes.
+name: oilpipe
+
+services:
+  plant:
+    image: oilpipe:0.1.0
+    build:
+      context: ..
+      dockerfile: Dockerfile
+    command: ["plant", "--host", "0.0.0.0", "--port", "5020", "--scenario", "paper", "--time-scale", "1"]
+    environment:
+      OILPIPE_CONFIG_DIR: /etc/oilpipe
+    volumes:
+      - ../config:/etc/oilpipe:ro
+    networks: [pipeline]
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 5020), 2).close()"]
+      interval: 10s
+      timeout: 3s
+      retries: 3
+    restart: unless-stopped
+    read_only: true
+    tmpfs: [/tmp]
+    security_opt: ["no-new-privileges:true"]
+    cap_drop: [ALL]
+
+  controller:
+    image: oilpipe:0.1.0
+    command: ["controller", "--config", "/etc/oilpipe/service.toml", "--plant-host", "plant", "--plant-port", "5020"]
+    environment:
+      OILPIPE_CONFIG_DIR: /etc/oilpipe
+    depends_on:
+      plant:
+        condition: service_healthy
+    volumes:
+      - ../config:/etc/oilpipe:ro
+      - historian:/var/lib/oilpipe/data
+      - pki:/var/lib/oilpipe/pki
+    ports:
+      - "4840:4840"   # dispatch OPC UA for the operators' clients
+    networks: [pipeline]
+    restart: unless-stopped
+    read_only: true
+    tmpfs: [/tmp]
+    security_opt: ["no-new-privileges:true"]
+    cap_drop: [ALL]
+    stop_grace_period: 10s
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    profiles: [monitoring]
+    command: ["--config.file=/etc/prometheus/prometheus.yml"]
+    volumes:
+      - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+    networks: [pipeline]
+    ports:
+      - "127.0.0.1:9090:9090"
+
+networks:
+  pipeline:
+    driver: bridge
+    internal: false
+
+volumes:
+  historian:
+  pki:
