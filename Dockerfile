@@ -22,9 +22,10 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     OILPIPE_CONFIG_DIR=/etc/oilpipe \
     MPLCONFIGDIR=/tmp/matplotlib
-COPY --from=build /wheels /wheels
-RUN pip install --no-index --find-links=/wheels "oilpipe==${OILPIPE_VERSION}" \
-    && rm -rf /wheels \
+# The wheels are bind-mounted from the build stage for this one step only: a COPY of them
+# would stay in the image as a layer of its own (~90 MB) even after an `rm -rf /wheels`.
+RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
+    pip install --no-index --find-links=/wheels "oilpipe==${OILPIPE_VERSION}" \
     && useradd --system --uid 10001 --user-group --home-dir /var/lib/oilpipe --create-home oilpipe \
     && mkdir -p /etc/oilpipe /var/lib/oilpipe/pki /var/lib/oilpipe/data \
     && chown -R oilpipe:oilpipe /var/lib/oilpipe

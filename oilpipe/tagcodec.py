@@ -76,6 +76,10 @@ def registers_to_float32(regs: Sequence[int]) -> float:
     return struct.unpack(">f", struct.pack(">HH", regs[0], regs[1]))[0]
 
 
+def _f32(x: float) -> float:
+    return struct.unpack(">f", struct.pack(">f", x))[0]
+
+
 NAN_REGISTERS = float32_to_registers(math.nan)
 OVER_RANGE_REGISTERS = float32_to_registers(math.inf)
 UNDER_RANGE_REGISTERS = float32_to_registers(-math.inf)
@@ -129,8 +133,12 @@ def validate_command(tag: Tag, value: object) -> float | int | bool:
             raise CodecError(f"{tag.name} = {value!r}: not one of {codes}", "out_of_range")
         return int(value)
     rng = tag.engineering_range()
-    if rng is not None and not rng[0] <= value <= rng[1]:
-        raise CodecError(f"{tag.name} = {value!r} outside [{rng[0]:g}, {rng[1]:g}] {tag.unit}", "out_of_range")
+    if rng is not None:
+        lo, hi, v = rng[0], rng[1], value
+        if tag.type == "float32":  # compare as the register carries them: 1.1 is 1.10000002 in float32
+            lo, hi, v = _f32(lo), _f32(hi), _f32(value)
+        if not lo <= v <= hi:
+            raise CodecError(f"{tag.name} = {value!r} outside [{rng[0]:g}, {rng[1]:g}] {tag.unit}", "out_of_range")
     if tag.type == "float32":
         return float(value)
     return int(round(value / tag.scale)) * tag.scale if tag.scale != 1.0 else int(round(value))

@@ -577,13 +577,16 @@ def moc_step(
         raise ValueError(f"{grid.n_sections} sections need {grid.n_sections + 1} junctions, got {len(junctions)}")
     dt = grid.dt_s
     t_next = state.t_s + dt
-    grad_dn = gradient(state.q_dn_m3_s)
     cav_old = state.cavity_m3 > 0.0
     if cav_old.any():
+        # The faces differ only at cavities: one friction call on both, its set-up cost paid once.
+        n = state.q_dn_m3_s.size
+        both = gradient(np.concatenate([state.q_dn_m3_s, state.q_up_m3_s[cav_old]]))
+        grad_dn = both[:n]
         grad_up = grad_dn.copy()
-        grad_up[cav_old] = gradient(state.q_up_m3_s[cav_old])
+        grad_up[cav_old] = both[n:]
     else:
-        grad_up = grad_dn
+        grad_dn = grad_up = gradient(state.q_dn_m3_s)
     cp, cm = characteristic_constants(grid, state, grad_dn, grad_up, brunone_k)
 
     # Interior nodes: both characteristics meet; B is the same on both sides inside a section.
@@ -646,13 +649,15 @@ def moc_step(
 
 
 def line_pack_m3(grid: MocGrid, state: MocState, p_ref_pa: float = 0.0) -> float:
-    """Volume stored in the line by compressibility, A dx (P - P_ref) / (rho c^2), plus vapour cavities. [m^3]
+    """Liquid volume in the line beyond its geometric volume at ``p_ref_pa``. [m^3]
 
-    Its change over time equals the net inflow (continuity (4)), which the
-    tests use to check volume conservation.
+    Compressibility stores A dx (P - P_ref) / (rho c^2) per reach; a vapour
+    cavity displaces its own volume of liquid. The change of this figure
+    over time equals the net inflow (continuity (4)), which the tests use to
+    check volume conservation.
     """
     p = state.p_pa - p_ref_pa
     c = grid.reach_wave_speed_m_s
     mean = 0.5 * (p[:-1] + p[1:])
     stored = grid.area_m2 * grid.reach_dx_m * mean / (grid.density_kg_m3 * c * c)
-    return float(np.sum(stored[grid.reach_valid]) + np.sum(state.cavity_m3))
+    return float(np.sum(stored[grid.reach_valid]) - np.sum(state.cavity_m3))

@@ -304,7 +304,7 @@ class MocPlant:
         return self.grid.x_m / 1e3, self._p_env_min / BAR, self._p_env_max / BAR
 
     def line_pack_m3(self) -> float:
-        """Volume stored by compressibility and in vapour cavities (reference 0 Pa). [m^3]"""
+        """Liquid stored by compressibility less the vapour cavities (reference 0 Pa); changes by the net inflow. [m^3]"""
         return line_pack_m3(self.grid, self._state)
 
     # Internals ------------------------------------------------------------

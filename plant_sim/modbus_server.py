@@ -133,6 +133,7 @@ class ModbusPlcServer:
         self.port = port
         self.unit_id = codec.table.modbus.unit_id
         self.refused_writes = 0
+        self.illegal_address = 0
         self._internal = False
         self._foreign_units: set[int] = set()
         self._server: ModbusTcpServer | None = None
@@ -210,6 +211,10 @@ class ModbusPlcServer:
     # ---------------------------------------------------------------- request hooks
     def _trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU | None:
         if sending:
+            if getattr(pdu, "exception_code", 0) == ExcCodes.ILLEGAL_ADDRESS:
+                self.illegal_address += 1
+                log.warning("refused Modbus request fc %d: address outside the map (exception 2)",
+                            pdu.function_code & 0x7F)
             return pdu
         if self.faults.no_answer():
             self.faults.dropped += 1

@@ -77,7 +77,8 @@ class _ValidatingAttributeService(AttributeService):
         super().__init__(aspace)
         self._owner = owner
 
-    async def write(self, params: ua.WriteParameters, user: User = User(role=UserRole.Admin)) -> list[ua.StatusCode]:
+    async def write(self, params: ua.WriteParameters, user: User | None = None) -> list[ua.StatusCode]:
+        user = user if user is not None else User(role=UserRole.Admin)  # the base class's default
         results: list[ua.StatusCode] = []
         for wv in params.NodesToWrite:
             tag = self._owner.tag_by_node.get(wv.NodeId)

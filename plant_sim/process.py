@@ -43,7 +43,14 @@ from typing import Any
 from oilpipe.config import ConfigError, PlantConfig, load_plant_config
 from oilpipe.hydraulics.line import Line
 from oilpipe.hydraulics.steady import steady_point_for_flow
-from oilpipe.scenarios import PlantFaultEvent, Scenario, SensorFaultEvent, StationTripEvent, ViscosityStep, load_scenario
+from oilpipe.scenarios import (
+    PlantFaultEvent,
+    Scenario,
+    SensorFaultEvent,
+    StationTripEvent,
+    ViscosityStep,
+    load_scenario,
+)
 from oilpipe.tagcodec import TagCodec, float32_to_registers, next_counter, registers_to_float32
 from oilpipe.tags import TagTable, load_tag_table, station_tag
 from plant_sim.admin import (
@@ -58,8 +65,8 @@ from plant_sim.admin import (
     StatusRequest,
     ViscosityRequest,
 )
-from plant_sim.model import PlantOutputs, make_plant
 from plant_sim.modbus_server import CommandRefused, CommFaults, ModbusPlcServer
+from plant_sim.model import PlantOutputs, make_plant
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,
@@ -556,6 +563,7 @@ class PlantProcess:
             "sensor_faults": core.describe_faults(),
             "comm": self.faults.describe(),
             "refused_writes": self.modbus.refused_writes + (self.opcua.refused_writes if self.opcua else 0),
+            "illegal_address_requests": self.modbus.illegal_address,
         }
 
 
@@ -642,8 +650,9 @@ async def _serve(core: PlantCore, options: ProcessOptions) -> int:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    for noisy in ("pymodbus", "asyncua"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    logging.getLogger().setLevel(args.log_level)  # also when a caller configured logging first
+    logging.getLogger("pymodbus").setLevel(logging.WARNING)
+    logging.getLogger("asyncua").setLevel(logging.ERROR)  # NoSecurity on loopback: its warnings are expected
     try:
         core, options = build(args)
     except ConfigError as exc:

@@ -88,25 +88,35 @@ def test_vapour_cavity_at_valve_matches_wave_analysis():
     vol, p_valve = [], []
     pack0 = line_pack_m3(g, state)
     v_in = 0.0
+    mismatch = []
     for _ in range(12 * N):
         new = moc_step(g, state, junctions, _no_friction, 0.0, pv)
         v_in += 0.5 * g.dt_s * (state.q_dn_m3_s[0] + new.q_dn_m3_s[0])
         state = new
         vol.append(state.cavity_m3[-1])
         p_valve.append(state.p_pa[-1])
-        # Continuity: liquid pack plus vapour volume grow by exactly what the reservoir supplies.
-        assert line_pack_m3(g, state) - pack0 == pytest.approx(v_in, abs=1e-12)
+        # Continuity: liquid pack less vapour volume grows by what the reservoir supplies, less the
+        # valve's outflow (Q0 falling to 0 over the first step, trapezoidal like the inflow). The
+        # cavity volume is integrated with the new flows (psi = 1), the inflow by the trapezoid rule:
+        # while a cavity is open they differ by at most half a step of flow, not cumulatively.
+        mismatch.append(line_pack_m3(g, state) - pack0 - (v_in - 0.5 * g.dt_s * Q0))
     vol_a, p_a = np.array(vol), np.array(p_valve)
-    open_steps = np.flatnonzero(vol_a > 1e-12) + 1  # step numbers k with a cavity
-    t_closure = 1  # the valve shuts during step 1
-    assert open_steps[0] - t_closure == 2 * N  # opens at 2L/c after the closure
-    assert abs((open_steps[-1] - t_closure) - 10 * N) <= 1  # closes at 10L/c
-    assert np.argmax(vol_a) + 1 - t_closure in (6 * N - 1, 6 * N)
+    steps = np.arange(1, vol_a.size + 1)
+    t_closure = 1  # the valve shuts during step 1; tau = (k - t_closure) dt
+    first_open = int(steps[vol_a > 0.0][0])
+    collapse = int(steps[(steps > first_open) & (p_a > pv)][0])
+    assert first_open - t_closure == 2 * N  # opens at tau = 2L/c
+    assert collapse - t_closure in (10 * N - 1, 10 * N)  # closes at tau = 10L/c (round-off decides the step)
+    assert int(np.argmax(vol_a)) + 1 - t_closure in (6 * N - 1, 6 * N)  # peak at tau = 6L/c
     assert vol_a.max() == pytest.approx(Q0 * 2 * LENGTH / C, rel=1e-9)
     # Held at vapour pressure while open, never below, and the collapse surge returns above p0.
-    assert np.all(p_a[open_steps - 1] == pv)
+    assert np.all(p_a[first_open - 1 : collapse - 1] == pv)
     assert p_a.min() >= pv
-    assert p_a[open_steps[-1] + 1] > p0
+    assert p_a[collapse - 1] > p0
+    mis = np.abs(np.array(mismatch))
+    assert mis.max() <= 0.5 * g.dt_s * Q0 * (1 + 1e-9)
+    assert mis[: first_open - 1].max() < 1e-12  # liquid before the cavity: exact
+    assert mis[collapse:].max() < 1e-12  # and exact again once it has closed
 
 
 def test_station_flow_on_the_pump_curve():

@@ -305,24 +305,38 @@ class PressureMap:
         self._node_lo = np.array([r.lower_bar for r in self._nodes])
         self._node_hi = np.array([r.upper_bar for r in self._nodes])
 
-    def select_rows(self, r1_bar: float, r2_bar: float, spread_bar: float) -> list[PressureRow]:
-        """Station rows plus the line nodes that can bind for rises within +-spread of (r1, r2).
+    def select_rows(self, r1_bar: float, r2_bar: float, spread_bar) -> list[PressureRow]:
+        """The rows that can bind while the rises stay within +-spread of (r1, r2).
 
-        A node constraint is affine in (r1, r2), so over the box its margin is
-        smallest at a corner: the nodes with the smallest margin at the centre
-        or at any corner (lower and upper limit separately) are the ones that
-        can bind first. Keeps the QP small (a handful of rows instead of 200).
+        A row is affine in (r1, r2), so over the box its value moves by at
+        most |alpha| spread_1 + |beta| spread_2: a row whose margin is larger
+        cannot become active and is left out of the QP (for a line node that
+        is almost all of them). Of the line nodes that remain, those with
+        the smallest margin at the centre or at a corner of the box are kept
+        (the minimum of an affine family over a box sits at a corner).
+        ``spread_bar`` is a scalar or one value per station. [bar]
         """
+        sp = np.broadcast_to(np.asarray(spread_bar, dtype=float), (2,))
+        out = []
+        for r in self.station_rows:
+            reach = abs(r.alpha) * sp[0] + abs(r.beta) * sp[1]
+            v = r.value_bar(r1_bar, r2_bar)
+            if v - r.lower_bar <= reach or r.upper_bar - v <= reach:
+                out.append(r)
+        d1 = np.array([0.0, -1.0, 1.0, 0.0, 0.0, -1.0, -1.0, 1.0, 1.0]) * sp[0]
+        d2 = np.array([0.0, 0.0, 0.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0]) * sp[1]
+        v = (self._node_c[:, None] + self._node_a[:, None] * (r1_bar + d1[None, :])
+             + self._node_b[:, None] * (r2_bar + d2[None, :]))
+        reach = np.abs(self._node_a) * sp[0] + np.abs(self._node_b) * sp[1]
         chosen: set[int] = set()
-        for d1 in (0.0, -spread_bar, spread_bar):
-            for d2 in (0.0, -spread_bar, spread_bar):
-                v = self._node_c + self._node_a * (r1_bar + d1) + self._node_b * (r2_bar + d2)
-                lo_margin = v - self._node_lo
-                hi_margin = self._node_hi - v
-                if np.isfinite(lo_margin).any():
-                    chosen.add(int(np.argmin(lo_margin)))
-                chosen.add(int(np.argmin(hi_margin)))
-        return list(self.station_rows) + [self._nodes[i] for i in sorted(chosen)]
+        for margin, lim in ((v - self._node_lo[:, None], self._node_lo), (self._node_hi[:, None] - v, self._node_hi)):
+            if not np.isfinite(lim).any():
+                continue
+            can_bind = margin.min(axis=1) <= reach
+            if can_bind.any():
+                for idx in np.argmin(np.where(can_bind[:, None], margin, np.inf), axis=0):
+                    chosen.add(int(idx))
+        return out + [self._nodes[i] for i in sorted(chosen)]
 
 
 def _route_tag(km: float) -> str:

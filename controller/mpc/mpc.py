@@ -39,7 +39,7 @@ from controller.mpc.qp import (
 )
 from controller.mpc.settings import MpcSettings
 
-__all__ = ["MpcSolution", "TwoStationMpc"]
+__all__ = ["MpcSolution", "TwoStationMpc", "first_move_gains"]
 
 Array = NDArray[np.float64]
 
@@ -103,7 +103,8 @@ class TwoStationMpc:
         hp, hu = s.prediction_horizon, s.control_horizon
         n_u = len(model.speeds)
         pred = predict(model, dq0, d, speeds_now, applied, hp, hu)
-        spread = float(np.max(lin.gain_bar)) * self.rate * hu + 1.0
+        # How far the rises can move over the control horizon (plus the flow's share and some room).
+        spread = lin.gain_bar * self.rate * hu + lin.flow_slope_bar * 0.05 + 1.0
         rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
         discharge = [r for r in rows if r.name.endswith("_discharge")]
         groups = sorted({r.group for r in rows}) + [f"rate_{r.name}" for r in discharge]
@@ -116,7 +117,7 @@ class TwoStationMpc:
             split_cost(pred, s.split_weight, target_speeds, lin.gain_bar, nz),
         ]
         cons = [
-            speed_bound_rows(pred, self.speed_min, self.speed_max, self.rate),
+            speed_bound_rows(pred, self.speed_min, self.speed_max, self.rate, nz),
             pressure_rows(pred, model.flow_m3_s, rows, lin, bias_bar, slack_cols, nz),
             rate_rows(pred, model.flow_m3_s, q_now, discharge, lin, self.pressure_step_bar, slack_cols, nz),
         ]
@@ -162,3 +163,43 @@ class TwoStationMpc:
         flow = (model.flow_m3_s + pred.q_free + pred.Phi @ res.x[: n_u * hu]) if pred is not None else np.zeros(0)
         return MpcSolution(True, tuple(float(v) for v in plan[0]), plan, "solved", res.cost, slack,
                            res.iterations, res.solve_ms, flow, data.G.shape[0])
+
+
+def first_move_gains(model: DesignModel, horizon: int, control_horizon: int, output_weight: float,
+                     move_weight: float, split_weight: float = 0.0, rise_gain_bar=None) -> dict[str, Array]:
+    """Linear map from the estimates to the unconstrained first move du(k) of cost (26).
+
+    du(k) = -K_x dQ_hat - K_d d_hat - K_u (u(k-1) - n_lin) [- K_n (n(k) - n_lin)] + K_t dq_target
+    + K_s (n_target - n_lin), one row per input, with no constraint active. For the
+    study's single-input design (x = [dQ, d], zero-order hold) K_u = b K_d, i.e.
+    du = -K_x dQ_hat - K_f (d_hat + b u) with K_f = K_d.
+    """
+    n_u = len(model.speeds)
+    nz = n_u * control_horizon
+    n_lin = np.asarray(model.speeds, dtype=float)
+    g = np.ones(n_u) if rise_gain_bar is None else np.asarray(rise_gain_bar, dtype=float)
+
+    def move(dq0: float, d: float, applied, now, target_dq: float, target_speeds) -> Array:
+        pred = predict(model, dq0, d, now, applied, horizon, control_horizon)
+        P1, q1 = output_cost(pred, output_weight, target_dq, nz)
+        P2, q2 = move_cost(nz, move_weight, nz)
+        P3, q3 = split_cost(pred, split_weight, target_speeds, g, nz)
+        return np.linalg.solve(P1 + P2 + P3, -(q1 + q2 + q3))[:n_u]
+
+    base = move(0.0, 0.0, n_lin, n_lin, 0.0, n_lin)
+    out = {"K_x": -(move(1.0, 0.0, n_lin, n_lin, 0.0, n_lin) - base),
+           "K_d": -(move(0.0, 1.0, n_lin, n_lin, 0.0, n_lin) - base),
+           "K_t": move(0.0, 0.0, n_lin, n_lin, 1.0, n_lin) - base}
+    K_u = np.zeros((n_u, n_u))
+    K_n = np.zeros((n_u, n_u))
+    K_s = np.zeros((n_u, n_u))
+    for j in range(n_u):
+        e = np.zeros(n_u)
+        e[j] = 1.0
+        K_u[:, j] = -(move(0.0, 0.0, n_lin + e, n_lin + e, 0.0, n_lin) - base)
+        K_n[:, j] = -(move(0.0, 0.0, n_lin, n_lin + e, 0.0, n_lin) - base)
+        K_s[:, j] = move(0.0, 0.0, n_lin, n_lin, 0.0, n_lin + e) - base
+    out["K_u"] = K_u
+    out["K_n"] = K_n
+    out["K_s"] = K_s
+    return out

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import qpsolvers
 from numpy.typing import NDArray
+from scipy import sparse
 
 from controller.mpc.design_model import DesignModel, PressureRow
 
@@ -106,7 +107,7 @@ def predict(model: DesignModel, dq0: float, d: float, speeds_now, applied, horiz
     return Prediction(q_free, Phi, S_free, M, horizon, control_horizon)
 
 
-def speed_bound_rows(pred: Prediction, lower, upper, rate: float) -> tuple[Array, Array]:
+def speed_bound_rows(pred: Prediction, lower, upper, rate: float, nz: int) -> tuple[Array, Array]:
     """Hard rows lower <= S_i <= upper for the commanded speeds S_1..S_Hu (G dU <= h). [-]
 
     A bound that the moves cannot reach from the present speed in time
@@ -122,7 +123,8 @@ def speed_bound_rows(pred: Prediction, lower, upper, rate: float) -> tuple[Array
         reach = i * rate
         rows += [M, -M]
         rhs += [np.maximum(upper, s - reach) - s, s - np.minimum(lower, s + reach)]
-    return np.vstack(rows), np.concatenate(rhs)
+    G = np.vstack(rows)
+    return np.hstack([G, np.zeros((G.shape[0], nz - G.shape[1]))]), np.concatenate(rhs)
 
 
 def move_bounds(n_u: int, control_horizon: int, rate: float) -> tuple[Array, Array]:
@@ -160,35 +162,33 @@ def split_cost(pred: Prediction, weight: float, target_speeds, rise_gain_bar, nz
     if weight == 0.0:
         return P, q
     k = pred.M.shape[2]
-    g = np.diag(np.asarray(rise_gain_bar, dtype=float))
-    tgt = np.asarray(target_speeds, dtype=float)
-    for i in range(1, pred.horizon + 1):
-        E = g @ pred.M[i]
-        e = g @ (pred.S_free[i] - tgt)
-        P[:k, :k] += 2.0 * weight * E.T @ E
-        q[:k] += 2.0 * weight * E.T @ e
+    g = np.asarray(rise_gain_bar, dtype=float)
+    E = g[None, :, None] * pred.M[1:]  # (H_p, n_u, k)
+    e = g[None, :] * (pred.S_free[1:] - np.asarray(target_speeds, dtype=float))  # (H_p, n_u)
+    P[:k, :k] = 2.0 * weight * np.einsum("hui,huj->ij", E, E)
+    q[:k] = 2.0 * weight * np.einsum("hui,hu->i", E, e)
     return P, q
 
 
-def soft_rows(E: Array, e: Array, lower: Array, upper: Array, slack_col: int, nz: int) -> tuple[Array, Array]:
-    """Rows lower - s <= E z + e <= upper + s for one slack column; infinite limits are dropped."""
-    rows, rhs = [], []
-    for r in range(E.shape[0]):
-        if math.isfinite(upper[r]):
-            row = np.zeros(nz)
-            row[: E.shape[1]] = E[r]
-            row[slack_col] = -1.0
-            rows.append(row)
-            rhs.append(upper[r] - e[r])
-        if math.isfinite(lower[r]):
-            row = np.zeros(nz)
-            row[: E.shape[1]] = -E[r]
-            row[slack_col] = -1.0
-            rows.append(row)
-            rhs.append(e[r] - lower[r])
-    if not rows:
-        return np.zeros((0, nz)), np.zeros(0)
-    return np.vstack(rows), np.asarray(rhs)
+def soft_rows(E: Array, e: Array, lower: Array, upper: Array, slack_col, nz: int) -> tuple[Array, Array]:
+    """Rows lower - s <= E z + e <= upper + s, each row with its group's slack column; infinite limits dropped.
+
+    ``slack_col`` is one column index for all rows or one per row.
+    """
+    E = np.atleast_2d(E)
+    n = E.shape[0]
+    cols = np.broadcast_to(np.asarray(slack_col, dtype=int), (n,))
+    up = np.isfinite(upper)
+    lo = np.isfinite(lower)
+    G = np.zeros((int(up.sum() + lo.sum()), nz))
+    k = E.shape[1]
+    nu_ = int(up.sum())
+    G[:nu_, :k] = E[up]
+    G[np.arange(nu_), cols[up]] = -1.0
+    G[nu_:, :k] = -E[lo]
+    G[nu_ + np.arange(int(lo.sum())), cols[lo]] = -1.0
+    h = np.concatenate([upper[up] - e[up], e[lo] - lower[lo]])
+    return G, h
 
 
 @dataclass(frozen=True)
@@ -216,75 +216,72 @@ class RiseLinearisation:
     def rises(self, speeds_expr: tuple[Array, Array], flow_expr: tuple[Array, Array]) -> list[tuple[Array, Array]]:
         """Affine expressions (E, e) of each rise from affine expressions of the speeds and the flow.
 
-        ``speeds_expr`` is (E_n (n_u, k), e_n (n_u,)), absolute speeds;
-        ``flow_expr`` is (E_q (k,), e_q), absolute flow.
+        ``speeds_expr`` is (E_n (..., n_u, k), e_n (..., n_u)), absolute speeds;
+        ``flow_expr`` is (E_q (..., k), e_q (...)), absolute flow. Leading axes
+        (the horizon) broadcast.
         """
         E_n, e_n = speeds_expr
         E_q, e_q = flow_expr
         out = []
         for j in range(self.rise_bar.size):
-            E = self.gain_bar[j] * E_n[j] - self.flow_slope_bar[j] * E_q
-            e = self.rise_bar[j] + self.gain_bar[j] * (e_n[j] - self.speeds[j]) - self.flow_slope_bar[j] * (
-                e_q - self.flow_m3_s)
+            E = self.gain_bar[j] * E_n[..., j, :] - self.flow_slope_bar[j] * E_q
+            e = (self.rise_bar[j] + self.gain_bar[j] * (e_n[..., j] - self.speeds[j])
+                 - self.flow_slope_bar[j] * (e_q - self.flow_m3_s))
             out.append((E, e))
         return out
 
 
-def _pressure_expr(row: PressureRow, r1: tuple[Array, Array], r2: tuple[Array, Array], bias: float) -> tuple[Array, float]:
-    return row.alpha * r1[0] + row.beta * r2[0], row.const_bar + bias + row.alpha * r1[1] + row.beta * r2[1]
+def _row_arrays(rows: list[PressureRow], bias_bar: dict[str, float]):
+    alpha = np.array([r.alpha for r in rows])
+    beta = np.array([r.beta for r in rows])
+    const = np.array([r.const_bar + bias_bar.get(r.name, 0.0) for r in rows])
+    lower = np.array([r.lower_bar for r in rows])
+    upper = np.array([r.upper_bar for r in rows])
+    return alpha, beta, const, lower, upper
+
+
+def _horizon_rises(pred: Prediction, q_lin: float, lin: RiseLinearisation):
+    """Rises at the instants k+1..k+H_p as arrays (H_p, k) and (H_p,)."""
+    speeds = (pred.M[1:], pred.S_free[1:])
+    flow = (pred.Phi, q_lin + pred.q_free)
+    return lin.rises(speeds, flow)
 
 
 def pressure_rows(pred: Prediction, q_lin: float, rows: list[PressureRow], lin: RiseLinearisation,
                   bias_bar: dict[str, float], slack_cols: dict[str, int], nz: int) -> tuple[Array, Array]:
     """Soft pressure limits of every selected row at every predicted instant k+1..k+H_p (27), (1)-(3)."""
-    k = pred.Phi.shape[1]
-    G_all, h_all = [], []
-    for i in range(1, pred.horizon + 1):
-        speeds = (pred.M[i], pred.S_free[i])
-        flow = (pred.Phi[i - 1], q_lin + pred.q_free[i - 1])
-        r1, r2 = lin.rises(speeds, flow)
-        E = np.zeros((len(rows), k))
-        e = np.zeros(len(rows))
-        lo = np.zeros(len(rows))
-        hi = np.zeros(len(rows))
-        for j, row in enumerate(rows):
-            E[j], e[j] = _pressure_expr(row, r1, r2, bias_bar.get(row.name, 0.0))
-            lo[j], hi[j] = row.lower_bar, row.upper_bar
-        for group in sorted({r.group for r in rows}):
-            idx = [j for j, r in enumerate(rows) if r.group == group]
-            G, h = soft_rows(E[idx], e[idx], lo[idx], hi[idx], slack_cols[group], nz)
-            G_all.append(G)
-            h_all.append(h)
-    return np.vstack(G_all), np.concatenate(h_all)
+    (E1, e1), (E2, e2) = _horizon_rises(pred, q_lin, lin)
+    alpha, beta, const, lower, upper = _row_arrays(rows, bias_bar)
+    # (H_p, rows, k) and (H_p, rows): every row at every instant.
+    E = alpha[None, :, None] * E1[:, None, :] + beta[None, :, None] * E2[:, None, :]
+    e = const[None, :] + alpha[None, :] * e1[:, None] + beta[None, :] * e2[:, None]
+    hp, nr = e.shape
+    cols = np.tile([slack_cols[r.group] for r in rows], hp)
+    return soft_rows(E.reshape(hp * nr, -1), e.reshape(-1), np.tile(lower, hp), np.tile(upper, hp), cols, nz)
 
 
 def rate_rows(pred: Prediction, q_lin: float, q_now: float, rows: list[PressureRow], lin: RiseLinearisation,
               max_step_bar: float, slack_cols: dict[str, int], nz: int) -> tuple[Array, Array]:
-    """Soft |P(k+i) - P(k+i-1)| <= max_step for the discharge rows, i = 1..H_p. [bar per cycle]
+    """Soft |P(k+i) - P(k+i-1)| <= max_step for the given (discharge) rows, i = 1..H_p. [bar per cycle]
 
     P(k) is the model value now (a bias cancels in the difference).
     """
+    (E1, e1), (E2, e2) = _horizon_rises(pred, q_lin, lin)
     k = pred.Phi.shape[1]
-    prev = None
-    G_all, h_all = [], []
-    zeros = np.zeros((len(lin.speeds), k))
-    for i in range(0, pred.horizon + 1):
-        if i == 0:
-            speeds, flow = (zeros, pred.S_free[0]), (np.zeros(k), q_now)
-        else:
-            speeds, flow = (pred.M[i], pred.S_free[i]), (pred.Phi[i - 1], q_lin + pred.q_free[i - 1])
-        r1, r2 = lin.rises(speeds, flow)
-        cur = [_pressure_expr(row, r1, r2, 0.0) for row in rows]
-        if prev is not None:
-            for row, (Ec, ec), (Ep, ep) in zip(rows, cur, prev, strict=True):
-                E = (Ec - Ep)[None, :]
-                e = np.array([ec - ep])
-                G, h = soft_rows(E, e, np.array([-max_step_bar]), np.array([max_step_bar]),
-                                 slack_cols[f"rate_{row.name}"], nz)
-                G_all.append(G)
-                h_all.append(h)
-        prev = cur
-    return np.vstack(G_all), np.concatenate(h_all)
+    (F1, f1), (F2, f2) = lin.rises((np.zeros((len(lin.speeds), k)), pred.S_free[0]), (np.zeros(k), q_now))
+    E1 = np.vstack([F1[None, :], E1])
+    E2 = np.vstack([F2[None, :], E2])
+    e1 = np.concatenate([[f1], e1])
+    e2 = np.concatenate([[f2], e2])
+    alpha, beta, const, _, _ = _row_arrays(rows, {})
+    E = alpha[None, :, None] * E1[:, None, :] + beta[None, :, None] * E2[:, None, :]
+    e = const[None, :] + alpha[None, :] * e1[:, None] + beta[None, :] * e2[:, None]
+    dE = (E[1:] - E[:-1]).reshape(-1, k)
+    de = (e[1:] - e[:-1]).reshape(-1)
+    hp = pred.horizon
+    cols = np.tile([slack_cols[f"rate_{r.name}"] for r in rows], hp)
+    lim = np.full(de.size, max_step_bar)
+    return soft_rows(dE, de, -lim, lim, cols, nz)
 
 
 @dataclass
@@ -341,7 +338,13 @@ def assemble(cost_terms: list[tuple[Array, Array]], constraints: list[tuple[Arra
 
 def solve_qp(data: QpData, solver: str, tolerance: float) -> QpResult:
     """Solve through qpsolvers; any status but solved, or a solution that fails the check, is a failure."""
-    problem = qpsolvers.Problem(data.P, data.q, data.G, data.h, None, None, data.lb, data.ub)
+    # Box bounds become rows here, and the matrices go in sparse: qpsolvers' own box conversion and
+    # dense-to-sparse step cost several times the solve itself on a problem this small.
+    G, h = _with_box_rows(data)
+    if solver == "daqp":
+        problem = qpsolvers.Problem(data.P, data.q, G, h)
+    else:
+        problem = qpsolvers.Problem(sparse.csc_matrix(data.P), data.q, sparse.csc_matrix(G), h)
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
@@ -365,6 +368,16 @@ def solve_qp(data: QpData, solver: str, tolerance: float) -> QpResult:
         return QpResult(False, f"check_failed: {reason}", None, math.nan, iterations, solve_ms)
     cost = float(0.5 * x @ data.P @ x + data.q @ x)
     return QpResult(True, "solved", x, cost, iterations, solve_ms)
+
+
+def _with_box_rows(data: QpData) -> tuple[Array, Array]:
+    nz = data.q.size
+    eye = np.eye(nz)
+    up = np.isfinite(data.ub)
+    lo = np.isfinite(data.lb)
+    G = np.vstack([data.G, eye[up], -eye[lo]])
+    h = np.concatenate([data.h, data.ub[up], -data.lb[lo]])
+    return G, h
 
 
 def check_solution(data: QpData, x: Array, tolerance: float) -> str | None:

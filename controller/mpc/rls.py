@@ -96,8 +96,15 @@ class RecursiveLeastSquares:
         """Restore the last good parameter and covariance."""
         self.theta, self.P = self._good[0].copy(), self._good[1].copy()
 
-    def update(self, phi: ArrayLike, y: float, learn: bool = True) -> RlsUpdate:
-        """One step of (28)-(29); ``learn=False`` freezes the estimate (bad or faulted data)."""
+    def update(self, phi: ArrayLike, y: float, learn: bool = True, noise_floor: float = 0.0) -> RlsUpdate:
+        """One step of (28)-(29); ``learn=False`` freezes the estimate (bad or faulted data).
+
+        ``noise_floor`` raises the excitation threshold for this step: a
+        regressor that is itself an estimate moves with the measurement noise,
+        and learning from those moves biases the estimate (errors in
+        variables), so only excursions clearly above the estimate's own
+        uncertainty count as excitation. [unit of phi]
+        """
         phi = np.atleast_1d(np.asarray(phi, dtype=float))
         residual = float(y - phi @ self.theta)
         tr = float(np.trace(self.P))
@@ -105,7 +112,7 @@ class RecursiveLeastSquares:
             return RlsUpdate(False, "frozen", self.theta.copy(), residual, tr)
         if not (np.all(np.isfinite(phi)) and np.isfinite(y)):
             return RlsUpdate(False, "not_finite", self.theta.copy(), residual, tr)
-        if float(np.linalg.norm(phi)) <= self.excitation_threshold:
+        if float(np.linalg.norm(phi)) <= max(self.excitation_threshold, noise_floor):
             return RlsUpdate(False, "no_excitation", self.theta.copy(), residual, tr)
         Pphi = self.P @ phi
         denom = self.forgetting + float(phi @ Pphi)

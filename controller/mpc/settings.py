@@ -25,19 +25,29 @@ __all__ = [
 
 
 class KalmanSettings(Frozen):
-    """Kalman filter (22)-(25) on x = [dQ, d] and its innovation monitor."""
+    """Kalman filter (22)-(25) on x = [dQ, d] and its innovation monitor.
 
-    process_noise_flow: float = Field(1e-6, gt=0.0, le=1.0, description="Q_f[0,0] [(m^3/s)^2]")
-    process_noise_disturbance: float = Field(1e-7, gt=0.0, le=1.0, description="Q_f[1,1] [(m^3/s)^2]")
+    The study's Q_f = diag(1e-6, 1e-7) lets the disturbance state follow the
+    meter noise: on ``paper`` it reacts in 18 s but feeds the noise to the
+    pumps, and the operating-phase IAE (9.7 m^3) is above the tuned PI's
+    (5.9 m^3). The defaults here, diag(1e-8, 1e-9), keep the flow inside
+    the band through the jump with d_hat at 90 % in about 90 s and about
+    half the IAE; see docs/performance-mpc.md for both runs.
+    """
+
+    process_noise_flow: float = Field(1e-8, gt=0.0, le=1.0, description="Q_f[0,0] [(m^3/s)^2]; study 1e-6")
+    process_noise_disturbance: float = Field(
+        1e-9, gt=0.0, le=1.0, description="Q_f[1,1] [(m^3/s)^2]; study 1e-7"
+    )
     measurement_noise: float = Field(2.5e-5, gt=0.0, le=1.0, description="R_f [(m^3/s)^2]")
     initial_flow_variance: float = Field(2.5e-5, gt=0.0, le=1.0, description="P0[0,0] [(m^3/s)^2]")
     initial_disturbance_variance: float = Field(1e-6, gt=0.0, le=1.0, description="P0[1,1] [(m^3/s)^2]")
     outlier_gate: float = Field(
         16.0, gt=1.0, le=1e6, description="one sample with NIS above this is not learned from (4 sigma) [-]"
     )
-    nis_window: int = Field(30, ge=5, le=10000, description="cycles in the windowed NIS test [-]")
+    nis_window: int = Field(20, ge=5, le=10000, description="cycles in the windowed NIS test [-]")
     nis_window_probability: float = Field(
-        0.9999, gt=0.5, lt=1.0, description="chi-square quantile of the windowed NIS fault test [-]"
+        0.999999, gt=0.5, lt=1.0, description="chi-square quantile of the windowed NIS fault test [-]"
     )
     fault_reinit_cycles: int = Field(
         30, ge=1, le=100000, description="a fault this long re-initialises the filter from the meter [cycles]"
@@ -52,6 +62,10 @@ class RlsSettings(Frozen):
 
     forgetting: float = Field(0.995, gt=0.5, le=1.0, description="lambda_f [-]")
     excitation_threshold_m3_s: float = Field(4e-3, ge=0.0, le=1.0, description="update only if |dQ_hat| above [m^3/s]")
+    excitation_sigmas: float = Field(
+        2.5, ge=0.0, le=10.0,
+        description="also require |dQ_hat| above this many posterior std of dQ_hat (noise is not excitation) [-]",
+    )
     initial_covariance: float = Field(10.0, gt=0.0, le=1e6, description="P0 of a [1/(m^3/s)^2]")
     covariance_min: float = Field(1.0, gt=0.0, le=1e6, description="trace floor (keeps it able to track) [1/(m^3/s)^2]")
     covariance_max: float = Field(1e3, gt=0.0, le=1e9, description="trace ceiling against wind-up [1/(m^3/s)^2]")
@@ -106,6 +120,9 @@ class MpcSettings(Frozen):
         0.2, ge=0.0, le=1.0, description="filter gain of measured-minus-model pressure bias (0: off) [-]"
     )
     pressure_bias_max_bar: float = Field(2.0, ge=0.0, le=50.0, description="largest pressure bias taken [bar]")
+    viscosity_filter_s: float = Field(
+        60.0, gt=0.0, le=36000.0, description="time constant of the viscosity estimate's low-pass [s]"
+    )
     relinearise_viscosity_change: float = Field(
         0.15, gt=0.0, le=10.0, description="re-linearise when the viscosity estimate moves by this fraction [-]"
     )

@@ -44,7 +44,7 @@ class SteadyTarget:
 def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_speeds, lin: RiseLinearisation,
                   pmap: PressureMap, speed_min, speed_max, bias_bar: dict[str, float], *,
                   split_weight: float, flow_penalty: float, slack_penalty: float, slack_quadratic: float,
-                  solver: str, tolerance: float) -> SteadyTarget:
+                  solver: str, tolerance: float, shortcut: bool = True) -> SteadyTarget:
     """Solve the target QP (see the module docstring).
 
     Parameters
@@ -59,6 +59,8 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
         Preferred split (the centre of the feasible band from the physics). [-]
     lin : RiseLinearisation
         Station rises linearised at the present point.
+    shortcut : bool
+        Use the closed form when it meets every limit (same optimum; tests turn it off to compare).
     """
     n_u = len(model.speeds)
     n_lin = np.asarray(model.speeds, dtype=float)
@@ -66,7 +68,7 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     q_off = (d + model.c) / (1.0 - model.a)
     q_ref = setpoint_m3_s - model.flow_m3_s
     ref = np.asarray(reference_speeds, dtype=float)
-    spread = float(np.max(np.abs(lin.gain_bar * (ref - lin.speeds)))) + 3.0
+    spread = np.abs(lin.gain_bar * (ref - lin.speeds)) + 3.0
     rows = pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
     groups = sorted({r.group for r in rows})
     nz = n_u + 1 + len(groups)
@@ -91,6 +93,20 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
         lo = np.array([r.lower_bar for r in sel])
         hi = np.array([r.upper_bar for r in sel])
         cons.append(soft_rows(E, e, lo, hi, slack_cols[g], nz))
+    # Shortcut: the split closest to the reference on the line K du = q_ref - q_off (a closed form). If it
+    # meets every limit it is the QP's optimum (t = 0 is optimal because the flow penalty is exact), and the
+    # solver is not needed; that is the usual case in operation.
+    W = lin.gain_bar**2
+    du_ref = ref - n_lin
+    resid = q_ref - q_off - K @ du_ref
+    du_a = du_ref + (K / W) * resid / float(K @ (K / W))
+    z_a = np.concatenate([du_a, [0.0], np.zeros(len(groups))])
+    lo_n = np.asarray(speed_min, dtype=float) - n_lin
+    hi_n = np.asarray(speed_max, dtype=float) - n_lin
+    inside = bool(np.all(du_a >= lo_n) and np.all(du_a <= hi_n))
+    if shortcut and inside and all(bool(np.all(G @ z_a <= h + 1e-9)) for G, h in cons):
+        return SteadyTarget(True, "analytic", tuple(float(v) for v in n_lin + du_a),
+                            model.flow_m3_s + float(K @ du_a + q_off), 0.0, 0.0, 0.0)
     # Cost: split term in squared bar of rise, exact penalty on the flow error and the slacks.
     P = np.zeros((nz, nz))
     q = np.zeros(nz)

@@ -1,0 +1,516 @@
+"""The adaptive-predictive controller: Kalman filter, RLS and the constrained two-station MPC.
+
+``AdaptiveMpc.step`` reads like the study's loop (Fig. 1):
+
+1. observe: Kalman predict with the speeds the drives actually ran, update
+   with the flow meter (gated, and monitored by the NIS test), RLS on a,
+   viscosity estimate, pressure-bias update, re-linearisation when the
+   operating point moved;
+2. steady-state target (the setpoint, or the feasible flow nearest to it);
+3. the MPC's QP;
+4. the fallback ladder decides what goes out, and the safety clamp has the
+   last word.
+
+``track`` runs step 1 only, every cycle another mode is in command, so the
+estimates are warm and the take-over is bumpless. The controller knows the
+plant through its configuration only (geometry, pump curves, limits,
+nominal viscosity) and the validated measurements in ``ProcessValues``.
+
+Frames. The filter's state is x = [Q - Q_lin, d] in the frame of the
+present design model. At an operating point (Q_lin the setpoint, n_lin its
+steady split) the frame is fixed until a re-linearisation; while tracking a
+start-up far from the setpoint the model is re-linearised every cycle at the
+present flow and speeds (an extended Kalman filter on the nonlinear model
+(12)). A change of frame keeps the one-cycle prediction at the present point
+unchanged (the disturbance absorbs the difference), so it is bumpless, and
+the reported disturbance is carried on continuously across frame changes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.base import ControlOutput, ProcessValues
+from controller.mpc.design_model import (
+    DesignModel,
+    PressureMap,
+    linearise_exact,
+    linearise_study,
+    viscosity_from_balance,
+)
+from controller.mpc.kalman import InnovationMonitor, KalmanFilter, offset_free_detectable
+from controller.mpc.ladder import FallbackLadder
+from controller.mpc.mpc import MpcSolution, TwoStationMpc
+from controller.mpc.qp import RiseLinearisation
+from controller.mpc.rls import RecursiveLeastSquares
+from controller.mpc.settings import AdaptiveMpcSettings
+from controller.mpc.target import SteadyTarget, steady_target
+from controller.safety import SpeedLimits, clamp_speeds
+from oilpipe.config import PlantConfig
+from oilpipe.hydraulics.line import Line
+from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
+
+__all__ = ["AdaptiveMpc"]
+
+FLOW_TAG = "flow_m3_s"
+
+
+@dataclass
+class _Observation:
+    """What the observe phase of one cycle found (for the QP and the diagnostics)."""
+
+    speeds: tuple[float, ...]
+    kf_updated: bool
+    nis: float
+    outlier: bool
+    rls_reason: str
+    relinearised: str
+
+
+class AdaptiveMpc:
+    """Adaptive MPC for the two-station line, implementing ``OperatingController``.
+
+    Parameters
+    ----------
+    plant_config : PlantConfig
+        Design knowledge: geometry, pump curves, limits, nominal viscosity.
+    settings : AdaptiveMpcSettings
+        Tuning (defaults: the study's).
+    cycle_s : float
+        Control cycle. [s]
+    """
+
+    name = "mpc"
+
+    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
+        if len(plant_config.pipeline.stations) != 2:
+            raise ValueError("AdaptiveMpc is designed for a line with two stations")
+        self.config = plant_config
+        self.settings = settings
+        self.cycle_s = float(cycle_s)
+        self.line = Line.from_config(plant_config)
+        self.limits = SpeedLimits(plant_config, cycle_s)
+        ms = settings.mpc
+        self.pmap = PressureMap(self.line, ms.pressure_margin_bar, ms.suction_margin_bar)
+        self._nu_nominal = plant_config.pipeline.viscosity_m2_s
+        self._speed_min = np.array(self.limits.speed_min)
+        self._speed_max = np.array(self.limits.speed_max)
+        step_bar = plant_config.limits.pressure_rate_max_bar_s * cycle_s * ms.pressure_rate_share
+        self.mpc = TwoStationMpc(self.pmap, ms, self._speed_min, self._speed_max, self.limits.rate_per_cycle,
+                                 step_bar, settings.ladder.solution_tolerance)
+        lad = settings.ladder
+        self.ladder = FallbackLadder(lad.hold_cycles, lad.estimator_fault_hold_cycles, self._speed_min,
+                                     self._speed_max, self.limits.rate_per_cycle)
+        ks = settings.kalman
+        self.monitor = InnovationMonitor(ks.nis_window, ks.nis_window_probability)
+        self.kf: KalmanFilter | None = None
+        self.model: DesignModel | None = None
+        self.rls: RecursiveLeastSquares | None = None
+        self.last_diagnostics: dict[str, float | str | bool] = {}
+        self.last_solution: MpcSolution | None = None
+        self.last_target: SteadyTarget | None = None
+        self._t_last: float | None = None
+        self._speeds_last: tuple[float, ...] | None = None
+        self._posterior_last: np.ndarray | None = None
+        self._posterior_var_last = 0.0
+        self._frame_setpoint: float | None = None
+        self._nu_hat = self._nu_nominal
+        self._nu_lin = self._nu_nominal
+        self._t_phys = math.nan
+        self._d_report_offset = 0.0
+        self._bias: dict[str, float] = {}
+        self._ref_cache: tuple[float, float, tuple[float, ...]] | None = None
+        self._range_cache: dict[float, tuple[float, float] | None] = {}
+        self._unreachable = False
+        self._unreachable_count = 0
+        self._fault_cycles = 0
+        self._cycles_since_relin = 0
+        self._detectable = True
+        self._commanding = False
+
+    # ------------------------------------------------------------------ protocol
+    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
+        """One cycle in command: observe, target, QP, ladder, clamp."""
+        t0 = time.perf_counter()
+        if not self._commanding:
+            self.ladder.reset()
+            self.ladder.record_safe(applied)
+        self._commanding = True
+        obs = self._observe(pv, setpoint_m3_s, applied, operating=True)
+        fault = self._estimator_fault()
+        sol: MpcSolution | None = None
+        target: SteadyTarget | None = None
+        if not all(pv.running):
+            lad = self.ladder.handover(applied)
+        elif fault:
+            lad = self.ladder.failure(applied, estimator_fault=True)
+        else:
+            lin = RiseLinearisation.at(self.line, obs.speeds, self._flow_estimate())
+            target = self._target(setpoint_m3_s, lin)
+            m = self.model
+            sol = self.mpc.solve(m, float(self.kf.x[0]), float(self.kf.x[1]), self._flow_estimate(), obs.speeds,
+                                 applied, target.flow_m3_s - m.flow_m3_s, target.speeds, lin, self._bias)
+            self.last_solution = sol
+            lad = self.ladder.success(sol.plan, applied) if sol.ok else self.ladder.failure(applied)
+        out = clamp_speeds(lad.speeds, applied, self.limits, running=pv.running)
+        if lad.rung < 2:
+            self.ladder.record_safe(out)
+        if lad.rung == 3:
+            status = "handover_pid"
+        elif fault:
+            status = "estimator_fault"
+        elif lad.rung > 0:
+            status = "qp_failed"
+        elif self._unreachable:
+            status = "setpoint_unreachable"
+        else:
+            status = "ok"
+        diag = self._diagnostics(obs, sol, target, lad.rung)
+        diag["cycle_compute_ms"] = (time.perf_counter() - t0) * 1e3
+        self.last_diagnostics = diag
+        return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
+
+    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
+        """Follow the plant while another mode commands: estimates stay warm, the ladder starts afresh."""
+        self._commanding = False
+        self.ladder.reset()
+        self.last_solution = None
+        obs = self._observe(pv, setpoint_m3_s, applied, operating=False)
+        self._estimator_fault()
+        self.last_diagnostics = self._diagnostics(obs, None, None, 0)
+
+    # ------------------------------------------------------------------ observe
+    def _flow_estimate(self) -> float:
+        return float(self.model.flow_m3_s + self.kf.x[0])
+
+    def _measured_speeds(self, pv: ProcessValues, applied) -> tuple[float, ...]:
+        out = []
+        for k, st in enumerate(self.config.pipeline.stations):
+            tag = f"{st.name.lower()}_speed"
+            v = pv.speeds[k]
+            out.append(float(applied[k]) if tag in pv.bad or not math.isfinite(v) else float(v))
+        return tuple(out)
+
+    def _linearise(self, flow: float, speeds, nu: float, steady: bool) -> DesignModel:
+        ms = self.settings.mpc
+        if ms.design_model == "study" and steady:
+            return linearise_study(self.line, flow, speeds, nu, self.cycle_s, ms.input_hold)
+        return linearise_exact(self.line, flow, speeds, nu, self.cycle_s, ms.input_hold, steady=steady)
+
+    def _feasible_range(self, nu: float) -> tuple[float, float] | None:
+        # 1 % steps of viscosity share one range: the search is ~20 ms, the range moves slowly with nu.
+        key = round(math.log(nu) / math.log(1.01))
+        if key not in self._range_cache:
+            try:
+                self._range_cache[key] = feasible_flow_range(self.line, nu, self.settings.mpc.suction_margin_bar)
+            except ValueError:
+                self._range_cache[key] = None
+            if len(self._range_cache) > 32:
+                self._range_cache.pop(next(iter(self._range_cache)))
+        return self._range_cache[key]
+
+    def _operating_point(self, setpoint: float, nu: float) -> tuple[float, tuple[float, ...]]:
+        """Linearisation point for a setpoint: the steady centre split, at the nearest feasible flow."""
+        rng = self._feasible_range(nu)
+        q = setpoint if rng is None else min(max(setpoint, rng[0]), rng[1])
+        sp = steady_point_for_flow(self.line, q, nu, "centre", self.settings.mpc.suction_margin_bar)
+        return q, sp.speeds
+
+    def _new_filter(self, model: DesignModel, dq: float) -> None:
+        ks = self.settings.kalman
+        A = np.array([[model.a, 1.0], [0.0, 1.0]])
+        self.kf = KalmanFilter(A, self._kf_input_matrix(model), [[1.0, 0.0]],
+                               np.diag([ks.process_noise_flow, ks.process_noise_disturbance]),
+                               [[ks.measurement_noise]], [dq, 0.0],
+                               np.diag([ks.initial_flow_variance, ks.initial_disturbance_variance]))
+        self.monitor.reset()
+
+    @staticmethod
+    def _kf_input_matrix(model: DesignModel) -> np.ndarray:
+        # u = [dn_old (2), dn_new (2), 1]: the last column carries the drift c of a non-steady point.
+        B = np.zeros((2, 5))
+        B[0, 0:2] = model.b_old
+        B[0, 2:4] = model.b_new
+        B[0, 4] = model.c
+        return B
+
+    def _set_model(self, model: DesignModel, speeds_now, carry_report: bool) -> None:
+        """Switch to a new design model; keep the present one-cycle prediction (bumpless)."""
+        old = self.model
+        if old is None or self.kf is None:
+            self.model = model
+            return
+        n = np.asarray(speeds_now, dtype=float)
+        q_hat = old.flow_m3_s + float(self.kf.x[0])
+
+        def pred(m: DesignModel, dq: float) -> float:
+            return m.flow_m3_s + m.predict(dq, n, n, 0.0)
+
+        # x_new = T x_old + offset; the map is affine in dq_old, so two evaluations give it exactly.
+        dq0 = q_hat - old.flow_m3_s
+        off_q = old.flow_m3_s - model.flow_m3_s
+        base = pred(old, dq0) - pred(model, dq0 + off_q)
+        slope = old.a - model.a
+        T = np.array([[1.0, 0.0], [slope, 1.0]])
+        offset = np.array([off_q, base - slope * dq0])
+        d_before = float(self.kf.x[1])
+        self.kf.transform(T, offset)
+        if carry_report:
+            self._d_report_offset += d_before - float(self.kf.x[1])
+        self.model = model
+        self.kf.set_model(A=np.array([[model.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(model))
+        self._posterior_last = None  # the RLS regression needs one cycle in the same frame
+        self._cycles_since_relin = 0
+        self._detectable = offset_free_detectable(self.kf.A, self.kf.C, 1) and 0.0 < model.a < 1.0
+
+    def _reset_rls(self, model: DesignModel) -> None:
+        rs = self.settings.rls
+        f = rs.time_constant_factor
+        # The plausible range is centred on the physics, not on what the RLS has learned so far.
+        t = self._t_phys if math.isfinite(self._t_phys) else model.time_constant_s
+        lo, hi = math.exp(-self.cycle_s / (t / f)), math.exp(-self.cycle_s / (t * f))
+        if self.rls is None:
+            self.rls = RecursiveLeastSquares([model.a], rs.initial_covariance, rs.forgetting,
+                                             rs.excitation_threshold_m3_s, rs.covariance_min, rs.covariance_max,
+                                             [lo], [hi], rs.max_step)
+        else:
+            self.rls.reset([model.a], None, [lo], [hi])
+
+    def _operating_model(self, setpoint: float, nu: float, speeds_now) -> DesignModel:
+        """Design model at the operating point of a setpoint, with the RLS correction of T carried over."""
+        q, n = self._operating_point(setpoint, nu)
+        model = self._linearise(q, n, nu, steady=True)
+        t_phys = model.time_constant_s
+        if self.model is not None and self.model.is_operating_point and math.isfinite(self._t_phys):
+            model = model.with_a(math.exp(-self.cycle_s / (t_phys * self.model.time_constant_s / self._t_phys)))
+        self._t_phys = t_phys
+        return model
+
+    def _observe(self, pv: ProcessValues, setpoint: float, applied, operating: bool) -> _Observation:
+        ks, ms = self.settings.kalman, self.settings.mpc
+        speeds = self._measured_speeds(pv, applied)
+        flow_ok = pv.flow_ok and math.isfinite(pv.flow_m3_s)
+        y = float(pv.flow_m3_s)
+        relin = ""
+        # Start (or after a long gap): a local model at the measured point, filter from the meter.
+        if self.kf is None:
+            q0 = y if flow_ok else 0.0
+            self.model = self._linearise(max(q0, 1e-3), speeds, self._nu_hat, steady=False)
+            self._new_filter(self.model, q0 - self.model.flow_m3_s)
+            self._t_last, self._speeds_last = pv.t_s, speeds
+            self._posterior_last = None
+            relin = "init"
+        cycles = max(int(round((pv.t_s - self._t_last) / self.cycle_s)), 0) if self._t_last is not None else 1
+        near = abs(self._flow_estimate() - setpoint) <= ms.track_local_band * max(setpoint, 1e-3)
+        want_operating = operating or near
+        # Frame choice: the operating point, or the present point (start-up).
+        if want_operating:
+            if not self.model.is_operating_point:
+                self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), self._speeds_last, False)
+                self._d_report_offset = 0.0
+                self._frame_setpoint = setpoint
+                self._nu_lin = self._nu_hat
+                self._reset_rls(self.model)
+                relin = "operating_point"
+            elif self._frame_setpoint is None or abs(setpoint - self._frame_setpoint) > 1e-9:
+                self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), self._speeds_last, True)
+                self._frame_setpoint = setpoint
+                self._nu_lin = self._nu_hat
+                self._reset_rls(self.model)
+                relin = "setpoint"
+        else:
+            q_hat = max(self._flow_estimate(), 1e-3)
+            if q_hat < 0.01:
+                # The column stands (check valves): nothing to filter, start from the meter.
+                self.model = self._linearise(0.01, self._speeds_last, self._nu_hat, steady=False)
+                self._new_filter(self.model, (y if flow_ok else 0.0) - self.model.flow_m3_s)
+                cycles = 0
+            else:
+                local = self._linearise(q_hat, self._speeds_last, self._nu_hat, steady=False)
+                d = float(self.kf.x[1])
+                self.kf.x = np.array([q_hat - local.flow_m3_s, d])
+                self.model = local
+                self.kf.set_model(A=np.array([[local.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(local))
+            self._frame_setpoint = None
+            self._posterior_last = None
+            relin = relin or "local"
+        # Time update over the cycles since the last observation (speeds interpolated over a gap).
+        m = self.model
+        n_lin = np.asarray(m.speeds)
+        s0 = np.asarray(self._speeds_last, dtype=float)
+        s1 = np.asarray(speeds, dtype=float)
+        for j in range(cycles):
+            a_ = s0 + (s1 - s0) * j / cycles
+            b_ = s0 + (s1 - s0) * (j + 1) / cycles
+            self.kf.predict(np.concatenate([a_ - n_lin, b_ - n_lin, [1.0]]))
+        prior = self.kf.x.copy()
+        # Measurement update, gated; the NIS goes to the monitor either way.
+        kf_updated, nis, outlier = False, math.nan, False
+        if flow_ok and cycles > 0:
+            upd = self.kf.update([y - m.flow_m3_s], gate=ks.outlier_gate)
+            nis, kf_updated, outlier = upd.nis, upd.applied, not upd.applied
+            self.monitor.push(upd.nis)
+        # RLS on a, at an operating point, one cycle after the last one in the same frame.
+        rls_reason = "not_operating_point"
+        if m.is_operating_point and self.rls is not None:
+            if self._posterior_last is None or cycles != 1:
+                rls_reason = "no_history"
+            else:
+                phi = float(self._posterior_last[0])
+                d_prev = float(self._posterior_last[1])
+                target = y - m.flow_m3_s - (m.b_old @ (s0 - n_lin) + m.b_new @ (s1 - n_lin) + m.c) - d_prev
+                learn = flow_ok and not outlier and not self.monitor.fault
+                floor = self.settings.rls.excitation_sigmas * math.sqrt(max(self._posterior_var_last, 0.0))
+                res = self.rls.update([phi], target, learn=learn, noise_floor=floor)
+                rls_reason = res.reason
+                if res.updated:
+                    new = m.with_a(float(res.theta[0]))
+                    self.model = new
+                    self.kf.set_model(A=np.array([[new.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(new))
+                    self._detectable = offset_free_detectable(self.kf.A, self.kf.C, 1) and 0.0 < new.a < 1.0
+        del prior
+        self._posterior_last = self.kf.x.copy() if (kf_updated and self.model.is_operating_point) else None
+        self._posterior_var_last = float(self.kf.P[0, 0])
+        # Viscosity estimate from the steady flow the model expects at these speeds, and re-linearisation.
+        if self.model.is_operating_point:
+            m = self.model
+            q_ss = m.flow_m3_s + (m.b @ (s1 - np.asarray(m.speeds)) + float(self.kf.x[1]) + m.c) / (1.0 - m.a)
+            nu = viscosity_from_balance(self.line, q_ss, speeds)
+            if nu is not None and kf_updated:
+                # Low-pass: the balance turns the disturbance estimate's noise into viscosity noise (a
+                # 4e-4 m^3/s wobble of d_hat is 6 l/s of steady flow); only a lasting change should move it.
+                g = min(self.cycle_s / ms.viscosity_filter_s, 1.0)
+                self._nu_hat += g * (nu - self._nu_hat)
+            self._cycles_since_relin += 1
+            moved = abs(self._nu_hat / self._nu_lin - 1.0) > ms.relinearise_viscosity_change
+            if moved and self._cycles_since_relin > 5 and not self.monitor.fault:
+                self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), speeds, True)
+                self._nu_lin = self._nu_hat
+                self._reset_rls(self.model)
+                relin = "viscosity"
+        self._update_bias(pv, speeds)
+        self._t_last, self._speeds_last = pv.t_s, speeds
+        return _Observation(speeds, kf_updated, nis, outlier, rls_reason, relin)
+
+    def _update_bias(self, pv: ProcessValues, speeds) -> None:
+        """Measured minus modelled pressure, filtered: corrects the rows that have a transmitter."""
+        gain = self.settings.mpc.pressure_bias_gain
+        if gain == 0.0 or not self.model.is_operating_point:
+            return
+        lim = self.settings.mpc.pressure_bias_max_bar
+        lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
+        r1, r2 = float(lin.rise_bar[0]), float(lin.rise_bar[1])
+        st = self.config.pipeline.stations
+        measured = {
+            f"{st[0].name.lower()}_discharge_pressure_bar": pv.discharge_bar[0],
+            f"{st[1].name.lower()}_suction_pressure_bar": pv.suction_bar[1],
+            f"{st[1].name.lower()}_discharge_pressure_bar": pv.discharge_bar[1],
+        }
+        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
+            measured[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        for row in (*self.pmap.station_rows, *self.pmap.node_rows):
+            if row.tag is None or row.tag not in measured or row.tag in pv.bad:
+                continue
+            v = measured[row.tag]
+            if not math.isfinite(v):
+                continue
+            err = v - row.value_bar(r1, r2)
+            b = self._bias.get(row.name, 0.0)
+            self._bias[row.name] = min(max(b + gain * (err - b), -lim), lim)
+
+    def _estimator_fault(self) -> bool:
+        """Windowed NIS test, and a viscosity estimate outside the plausible range; re-initialise if it lasts."""
+        f = self.settings.kalman.viscosity_plausible_factor
+        implausible = not (self._nu_nominal / f <= self._nu_hat <= self._nu_nominal * f)
+        fault = self.monitor.fault or implausible
+        self._fault_cycles = self._fault_cycles + 1 if fault else 0
+        if self._fault_cycles >= self.settings.kalman.fault_reinit_cycles and self.model is not None:
+            # A lasting break: start the filter again from the meter (the prediction is the best prior left).
+            q = self._flow_estimate()
+            self._new_filter(self.model, q - self.model.flow_m3_s)
+            self._nu_hat = self._nu_lin
+            self._fault_cycles = 0
+            if self.rls is not None:
+                self.rls.roll_back()
+        return fault
+
+    # ------------------------------------------------------------------ target
+    def _reference_speeds(self, flow: float) -> tuple[float, ...]:
+        """Centre split of the feasible band at the estimated viscosity (recomputed when it moves by 1 %)."""
+        c = self._ref_cache
+        if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > 0.01:
+            sp = steady_point_for_flow(self.line, flow, self._nu_hat, "centre", self.settings.mpc.suction_margin_bar)
+            self._ref_cache = (flow, self._nu_hat, sp.speeds)
+        return self._ref_cache[2]
+
+    def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
+        ms = self.settings.mpc
+        m = self.model
+        ref = self._reference_speeds(m.flow_m3_s)
+        t = steady_target(m, float(self.kf.x[1]), setpoint, ref, lin, self.pmap, self._speed_min, self._speed_max,
+                          self._bias, split_weight=ms.target_split_weight, flow_penalty=ms.target_flow_penalty,
+                          slack_penalty=ms.target_slack_penalty, slack_quadratic=ms.slack_quadratic,
+                          solver=ms.solver, tolerance=self.settings.ladder.solution_tolerance)
+        if not t.ok:
+            # Keep the last good target; without one, the operating point itself.
+            prev = self.last_target
+            t = prev if prev is not None and prev.ok else SteadyTarget(
+                False, t.status, m.speeds, m.flow_m3_s, m.flow_m3_s - setpoint, math.nan, t.solve_ms)
+        else:
+            self.last_target = t
+        short = abs(t.flow_error_m3_s) > ms.unreachable_tolerance_m3_s
+        # Hysteresis: a few cycles in a row raise or clear the status (noise near the boundary).
+        if short != self._unreachable:
+            self._unreachable_count += 1
+            if self._unreachable_count >= ms.unreachable_cycles:
+                self._unreachable, self._unreachable_count = short, 0
+        else:
+            self._unreachable_count = 0
+        return t
+
+    # ------------------------------------------------------------------ report
+    def _diagnostics(self, obs: _Observation, sol: MpcSolution | None, target: SteadyTarget | None,
+                     rung: int) -> dict[str, float | str | bool]:
+        m, kf = self.model, self.kf
+        d = float(kf.x[1])
+        diag: dict[str, float | str | bool] = {
+            "flow_estimate_m3_s": self._flow_estimate(),
+            "disturbance_estimate_m3_s": d + self._d_report_offset,
+            "disturbance_frame_m3_s": d,
+            "a_hat": float(m.a),
+            "b1": float(m.b[0]),
+            "b2": float(m.b[1]),
+            "design_time_constant_s": float(m.time_constant_s),
+            "nis": float(obs.nis) if math.isfinite(obs.nis) else 0.0,
+            "nis_window_mean": float(self.monitor.mean),
+            "nis_window_bound": float(self.monitor.bound),
+            "kf_updated": bool(obs.kf_updated),
+            "kf_outlier": bool(obs.outlier),
+            "rls": obs.rls_reason,
+            "relinearised": obs.relinearised,
+            "viscosity_estimate_m2_s": float(self._nu_hat),
+            "operating_point_m3_s": float(m.flow_m3_s),
+            "qp_status": "" if sol is None else sol.status,
+            "qp_solve_ms": 0.0 if sol is None else float(sol.solve_ms),
+            "qp_iterations": -1.0 if sol is None else float(sol.iterations),
+            "qp_rows": 0.0 if sol is None else float(sol.n_rows),
+            "fallback_rung": float(rung),
+            "slack_max": 0.0 if sol is None or not sol.ok else float(sol.slack_max),
+            "setpoint_unreachable": bool(self._unreachable),
+            "detectable": bool(self._detectable),
+            "estimator_fault": bool(self._fault_cycles > 0),
+        }
+        if target is not None:
+            diag["target_flow_m3_s"] = float(target.flow_m3_s)
+            diag["target_speed_nps1"] = float(target.speeds[0])
+            diag["target_speed_nps2"] = float(target.speeds[1])
+            diag["target_status"] = target.status
+            diag["target_solve_ms"] = float(target.solve_ms)
+        if sol is not None and sol.ok:
+            for g, v in sol.slack.items():
+                diag[f"slack_{g}"] = float(v)
+        return diag

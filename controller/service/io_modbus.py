@@ -1,0 +1,158 @@
+"""Modbus TCP driver of the tag interface: pymodbus' async client with short timeouts.
+
+pymodbus' defaults (3 s timeout, 3 retries, its own reconnect loop) can
+block a request for about 12 s, six cycles. Here each request has the
+configured timeout (0.5 s) and few retries (1), pymodbus' own reconnection
+is off (``reconnect_delay=0``), and every call is also bounded by
+``asyncio.wait_for``; reconnection with a capped back-off is the
+:class:`~controller.service.tagio.TagInterface`'s job.
+
+One request reads the whole input-register block (measurements, quality
+word, status words, lockstep counter and time); one request writes the
+holding registers of a cycle (speed setpoints, heartbeat, mode requests and,
+in lockstep, the step request, which the plant handles last).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections.abc import Mapping
+
+from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+
+from controller.service.tagio import LinkError
+from oilpipe.tagcodec import CodecError, Reading, TagCodec
+
+__all__ = ["ModbusDriver"]
+
+log = logging.getLogger("controller.service.io_modbus")
+
+
+class ModbusDriver:
+    """The station PLCs' tags over Modbus TCP."""
+
+    name = "modbus"
+
+    def __init__(self, codec: TagCodec, host: str, port: int, unit_id: int, timeout_s: float, retries: int):
+        self.codec = codec
+        self.host = host
+        self.port = port
+        self.unit_id = unit_id
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self._client: AsyncModbusTcpClient | None = None
+
+    @property
+    def connected(self) -> bool:
+        return self._client is not None and self._client.connected
+
+    def _bound(self) -> float:
+        """Longest a request may take, retries included. [s]"""
+        return self.timeout_s * (self.retries + 1) + 0.25
+
+    async def connect(self) -> None:
+        await self.close()
+        client = AsyncModbusTcpClient(
+            self.host,
+            port=self.port,
+            timeout=self.timeout_s,
+            retries=self.retries,
+            reconnect_delay=0,  # no automatic reconnection inside pymodbus: the tag interface decides
+            reconnect_delay_max=0,
+        )
+        try:
+            ok = await asyncio.wait_for(client.connect(), timeout=self.timeout_s + 0.5)
+        except (TimeoutError, OSError, ModbusException) as exc:
+            client.close()
+            raise LinkError("connection", f"connect to {self.host}:{self.port}: {exc or type(exc).__name__}") from None
+        if not ok or not client.connected:
+            client.close()
+            raise LinkError("connection", f"connect to {self.host}:{self.port} refused")
+        self._client = client
+
+    async def close(self) -> None:
+        if self._client is not None:
+            client, self._client = self._client, None
+            client.close()
+
+    async def _call(self, request, what: str, bound: float | None = None):
+        """Run one request within its bound; sort the failure; a Modbus exception answer is 'refused'."""
+        if self._client is None:
+            raise LinkError("connection", "not connected")
+        try:
+            rr = await asyncio.wait_for(request, timeout=bound or self._bound())
+        except TimeoutError:
+            raise LinkError("timeout", f"{what}: no answer within {bound or self._bound():.2f} s") from None
+        except ModbusIOException as exc:
+            raise LinkError("timeout", f"{what}: {exc}") from None
+        except ConnectionException as exc:
+            raise LinkError("connection", f"{what}: {exc}") from None
+        except (ModbusException, OSError) as exc:
+            raise LinkError("protocol", f"{what}: {exc}") from None
+        if rr is None:
+            raise LinkError("protocol", f"{what}: empty answer")
+        if rr.isError():
+            code = getattr(rr, "exception_code", "?")
+            raise LinkError("refused", f"{what}: exception {code}")
+        return rr
+
+    async def read_inputs(self) -> dict[str, Reading]:
+        start, count = self.codec.block("input_register")
+        if self._client is None:
+            raise LinkError("connection", "not connected")
+        rr = await self._call(
+            self._client.read_input_registers(start, count=count, device_id=self.unit_id), "read input registers"
+        )
+        if len(rr.registers) < count:
+            raise LinkError("protocol", f"read input registers: {len(rr.registers)} of {count} registers")
+        return self.codec.decode_registers("input_register", start, rr.registers[:count])
+
+    async def read_commands(self) -> dict[str, object]:
+        if self._client is None:
+            raise LinkError("connection", "not connected")
+        hstart, hcount = self.codec.block("holding_register")
+        rr = await self._call(
+            self._client.read_holding_registers(hstart, count=hcount, device_id=self.unit_id),
+            "read holding registers",
+        )
+        out: dict[str, object] = {
+            n: r.value for n, r in self.codec.decode_registers("holding_register", hstart, rr.registers).items()
+        }
+        cstart, ccount = self.codec.block("coil")
+        rc = await self._call(
+            self._client.read_coils(cstart, count=ccount, device_id=self.unit_id), "read coils"
+        )
+        out.update(self.codec.decode_bits("coil", cstart, rc.bits[:ccount]))
+        return out
+
+    async def read_states(self) -> dict[str, bool]:
+        if self._client is None:
+            raise LinkError("connection", "not connected")
+        start, count = self.codec.block("discrete_input")
+        rr = await self._call(
+            self._client.read_discrete_inputs(start, count=count, device_id=self.unit_id), "read discrete inputs"
+        )
+        return self.codec.decode_bits("discrete_input", start, rr.bits[:count])
+
+    async def write(self, values: Mapping[str, object], timeout_s: float | None = None) -> None:
+        if self._client is None:
+            raise LinkError("connection", "not connected")
+        coils = {n: v for n, v in values.items() if self.codec.tag(n).table == "coil"}
+        regs = {n: v for n, v in values.items() if self.codec.tag(n).table == "holding_register"}
+        try:
+            coil_groups = self.codec.encode_coils(coils)
+            reg_groups = self.codec.encode_holding(regs)
+        except CodecError as exc:  # never send a value the tag table refuses
+            raise LinkError("refused", f"not sent: {exc}") from None
+        bound = None if timeout_s is None else max(timeout_s, self._bound())
+        for address, bits in coil_groups:
+            if len(bits) == 1:
+                req = self._client.write_coil(address, bits[0], device_id=self.unit_id)
+            else:
+                req = self._client.write_coils(address, bits, device_id=self.unit_id)
+            await self._call(req, f"write coils at {address}")
+        for address, payload in reg_groups:
+            req = self._client.write_registers(address, payload, device_id=self.unit_id)
+            await self._call(req, f"write registers at {address}", bound)
