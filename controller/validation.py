@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from controller.base import ProcessValues
 from controller.settings import ValidationSettings
 from oilpipe.config import PipelineConfig
+from oilpipe.signals import FLOW, measurement_names, route_tag, station_tag
 
 __all__ = ["SignalRanges", "default_ranges", "Validator", "Verdict"]
 
@@ -24,14 +25,14 @@ ACCEPT_JUMP_AFTER = 3
 
 def default_ranges(pipeline: PipelineConfig) -> SignalRanges:
     """Transmitter ranges when no tag table is given: what a real line's instruments would span."""
-    ranges: SignalRanges = {"flow_m3_s": (-0.1, 2.0), "tank_pressure_bar": (0.0, 100.0)}
-    for s in pipeline.stations:
-        p = s.name.lower()
-        ranges[f"{p}_suction_pressure_bar"] = (0.0, 100.0)
-        ranges[f"{p}_discharge_pressure_bar"] = (0.0, 100.0)
-        ranges[f"{p}_speed"] = (0.0, 1.5)
-    for km in pipeline.route_points_km:
-        ranges[f"route_{km:g}km_pressure_bar".replace(".", "p")] = (0.0, 100.0)
+    ranges: SignalRanges = {}
+    for name in measurement_names(pipeline):
+        if name == FLOW:
+            ranges[name] = (-0.1, 2.0)
+        elif name.endswith("_speed"):
+            ranges[name] = (0.0, 1.5)
+        else:
+            ranges[name] = (0.0, 100.0)
     return ranges
 
 
@@ -60,11 +61,11 @@ class Validator:
     def __post_init__(self) -> None:
         if not self.ranges:
             self.ranges = default_ranges(self.pipeline)
-        self._prefixes = [s.name.lower() for s in self.pipeline.stations]
-        self._route = [f"route_{km:g}km_pressure_bar".replace(".", "p") for km in self.pipeline.route_points_km]
+        self._stations = [s.name for s in self.pipeline.stations[:2]]
+        self._route = [route_tag(km) for km in self.pipeline.route_points_km]
 
     def _max_step(self, name: str) -> float:
-        if name == "flow_m3_s":
+        if name == FLOW:
             return self.settings.flow_max_step_m3_s
         if name.endswith("_pressure_bar"):
             return self.settings.pressure_max_step_bar
@@ -105,13 +106,15 @@ class Validator:
             values[name] = v
             if why:
                 reasons[name] = why
-        p1, p2 = self._prefixes[:2]
+        def pair(role: str) -> tuple[float, float]:
+            return values[station_tag(self._stations[0], role)], values[station_tag(self._stations[1], role)]
+
         pv = ProcessValues(
             t_s=t_s,
-            flow_m3_s=values["flow_m3_s"],
-            speeds=(values[f"{p1}_speed"], values[f"{p2}_speed"]),
-            suction_bar=(values[f"{p1}_suction_pressure_bar"], values[f"{p2}_suction_pressure_bar"]),
-            discharge_bar=(values[f"{p1}_discharge_pressure_bar"], values[f"{p2}_discharge_pressure_bar"]),
+            flow_m3_s=values[FLOW],
+            speeds=pair("speed"),
+            suction_bar=pair("suction_pressure_bar"),
+            discharge_bar=pair("discharge_pressure_bar"),
             route_pressure_bar=tuple(values[r] for r in self._route),
             bad=frozenset(reasons),
         )

@@ -36,8 +36,9 @@ from oilpipe.scenarios import (
     SensorFaultEvent,
     StationTripEvent,
 )
+from oilpipe.signals import measurement_names
 from plant_sim.model import PlantOutputs, make_plant
-from plant_sim.sensors import Sensors, measurement_names, true_signals
+from plant_sim.sensors import Sensors, true_signals
 
 __all__ = ["RunRecord", "run_scenario", "evaluate", "write_outputs", "Progress"]
 

@@ -24,6 +24,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from oilpipe.config import ConfigError, Frozen, default_config_dir, load_toml_model
+from oilpipe.signals import station_tag
 
 __all__ = [
     "TableName",
@@ -232,11 +233,6 @@ class TagTable(Frozen):
     @property
     def commands(self) -> tuple[Tag, ...]:
         return tuple(t for t in self.tags if t.kind == "command")
-
-
-def station_tag(station_name: str, role: str) -> str:
-    """Tag name of a per-station signal: ``station_tag("NPS2", "run") == "nps2_run"``."""
-    return f"{station_name.lower()}_{role}"
 
 
 def load_tag_table(path: Path | str | None = None) -> TagTable:

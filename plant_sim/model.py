@@ -92,7 +92,9 @@ class LumpedPlant:
     def set_viscosity(self, viscosity_m2_s: float) -> None:
         if not viscosity_m2_s > 0.0:
             raise ValueError(f"viscosity must be positive, got {viscosity_m2_s}")
-        self._nu = float(viscosity_m2_s)
+        if viscosity_m2_s != self._nu:
+            self._nu = float(viscosity_m2_s)
+            self._outputs = self._evaluate()  # the profile depends on the viscosity at once
 
     def set_running(self, station: int, running: bool) -> None:
         r = list(self._running)

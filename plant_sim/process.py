@@ -51,6 +51,7 @@ from oilpipe.scenarios import (
     ViscosityStep,
     load_scenario,
 )
+from oilpipe.signals import measurement_names
 from oilpipe.tagcodec import TagCodec, float32_to_registers, next_counter, registers_to_float32
 from oilpipe.tags import TagTable, load_tag_table, station_tag
 from plant_sim.admin import (
@@ -76,7 +77,7 @@ from plant_sim.plc import (
     TripCause,
     load_plc_config,
 )
-from plant_sim.sensors import ActiveFault, Sensors, measurement_names, true_signals
+from plant_sim.sensors import ActiveFault, Sensors, true_signals
 
 __all__ = [
     "STATION_COMMANDS",

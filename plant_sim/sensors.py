@@ -1,10 +1,6 @@
 """Field instruments: noise and faults between the true plant state and the tags.
 
-Signal names are the tag names of the tag table (``config/tags.toml``):
-``flow_m3_s``, ``<station>_suction_pressure_bar``,
-``<station>_discharge_pressure_bar``, ``<station>_speed``,
-``route_<km>km_pressure_bar``, ``tank_pressure_bar``, with ``<station>`` the
-station name in lower case (``nps1``). A reading is a float, NaN (the
+Signal names are the tag names of the tag table (``oilpipe.signals``). A reading is a float, NaN (the
 transmitter sends NaN), or ``None`` (no reading: dropout).
 """
 
@@ -17,12 +13,10 @@ import numpy as np
 
 from oilpipe.config import PipelineConfig
 from oilpipe.scenarios import NoiseConfig, SensorFaultEvent
+from oilpipe.signals import FLOW, TANK_PRESSURE, route_tag, station_tag
 from plant_sim.model import PlantOutputs
 
 __all__ = [
-    "station_prefix",
-    "route_tag",
-    "measurement_names",
     "true_signals",
     "ActiveFault",
     "Sensors",
@@ -33,34 +27,15 @@ OUT_OF_RANGE = math.inf
 """Marker for a transmitter's out-of-range code; the wire encodes it as its error value."""
 
 
-def station_prefix(name: str) -> str:
-    return name.lower()
-
-
-def route_tag(km: float) -> str:
-    return f"route_{km:g}km_pressure_bar".replace(".", "p")
-
-
-def measurement_names(pipeline: PipelineConfig) -> list[str]:
-    names = ["flow_m3_s"]
-    for s in pipeline.stations:
-        p = station_prefix(s.name)
-        names += [f"{p}_suction_pressure_bar", f"{p}_discharge_pressure_bar", f"{p}_speed"]
-    names += [route_tag(km) for km in pipeline.route_points_km]
-    names.append("tank_pressure_bar")
-    return names
-
-
 def true_signals(out: PlantOutputs, pipeline: PipelineConfig) -> dict[str, float]:
-    sig = {"flow_m3_s": out.flow_m3_s}
+    sig = {FLOW: out.flow_m3_s}
     for k, s in enumerate(pipeline.stations):
-        p = station_prefix(s.name)
-        sig[f"{p}_suction_pressure_bar"] = out.suction_bar[k]
-        sig[f"{p}_discharge_pressure_bar"] = out.discharge_bar[k]
-        sig[f"{p}_speed"] = out.speeds[k]
+        sig[station_tag(s.name, "suction_pressure_bar")] = out.suction_bar[k]
+        sig[station_tag(s.name, "discharge_pressure_bar")] = out.discharge_bar[k]
+        sig[station_tag(s.name, "speed")] = out.speeds[k]
     for km, v in zip(pipeline.route_points_km, out.route_pressure_bar, strict=True):
         sig[route_tag(km)] = v
-    sig["tank_pressure_bar"] = out.tank_pressure_bar
+    sig[TANK_PRESSURE] = out.tank_pressure_bar
     return sig
 
 

@@ -32,8 +32,9 @@ from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import Line
 from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
 from oilpipe.scenarios import NoiseConfig
+from oilpipe.signals import measurement_names
 from plant_sim.model import make_plant
-from plant_sim.sensors import Sensors, measurement_names, true_signals
+from plant_sim.sensors import Sensors, true_signals
 
 PASSWORDS = {"vera": "viewer-password-1", "otto": "operator-password-1", "erik": "engineer-password-1"}
 ROLES = {"vera": "viewer", "otto": "operator", "erik": "engineer"}

@@ -10,10 +10,11 @@ import pytest
 from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import BAR, Line, Profile, pressure_profile
 from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilpipe.signals import measurement_names
 from plant_sim.moc import MocConfig
 from plant_sim.moc_plant import MocPlant, lumped_profile_on_grid
 from plant_sim.model import LumpedPlant, PlantOutputs, make_plant
-from plant_sim.sensors import measurement_names, true_signals
+from plant_sim.sensors import true_signals
 
 CFG = PlantConfig()
 LINE = Line.from_config(CFG)

@@ -13,8 +13,9 @@ from controller.validation import Validator
 from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import Line
 from oilpipe.hydraulics.steady import steady_flow
+from oilpipe.signals import measurement_names
 from plant_sim.model import LumpedPlant
-from plant_sim.sensors import measurement_names, true_signals
+from plant_sim.sensors import true_signals
 
 CFG = PlantConfig()
 LIMITS = SpeedLimits(CFG, 2.0)

@@ -11,6 +11,7 @@ import pytest
 
 from oilpipe.config import ConfigError, PlantConfig, load_plant_config
 from oilpipe.scenarios import FAULT_KINDS
+from oilpipe.signals import measurement_names
 from oilpipe.tagcodec import (
     NAN_REGISTERS,
     OVER_RANGE_REGISTERS,
@@ -26,7 +27,6 @@ from oilpipe.tagcodec import (
 from oilpipe.tags import TagTable, load_tag_table, main, render_register_map
 from plant_sim.admin import SensorFaultRequest
 from plant_sim.process import check_tag_table
-from plant_sim.sensors import measurement_names
 
 ROOT = Path(__file__).resolve().parents[1]
 TAGS = ROOT / "config" / "tags.toml"

@@ -53,13 +53,18 @@ from controller.service.tagio import TagInterface
 from controller.service.telemetry import ServiceMetrics
 from oilpipe.scenarios import CommandEvent, ManualSpeedEvent, ModeEvent, Scenario
 from oilpipe.tagcodec import next_counter
-from oilpipe.tags import station_tag
 
 __all__ = ["DeadlineTicker", "PlantView", "OperatorScript", "CycleOutcome", "ControlCycle", "MODE_REMOTE"]
 
 log = logging.getLogger("controller.service.cycle")
 
 MODE_REMOTE = 1
+
+
+def station_tag(station: str, role: str) -> str:
+    """Tag name of a per-station signal (the tag table's convention): ``nps2_run``."""
+    return f"{station.lower()}_{role}"
+
 STAGES = ("read", "compute", "write", "publish", "record")
 
 

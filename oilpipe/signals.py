@@ -1,0 +1,36 @@
+"""Signal names: one spelling for the simulator, the tag table and the controller.
+
+``flow_m3_s``, ``<station>_suction_pressure_bar``,
+``<station>_discharge_pressure_bar``, ``<station>_speed``,
+``route_<km>km_pressure_bar``, ``tank_pressure_bar``, with ``<station>`` the
+station name in lower case (``nps1``).
+"""
+
+from __future__ import annotations
+
+from oilpipe.config import PipelineConfig
+
+__all__ = ["FLOW", "TANK_PRESSURE", "station_tag", "route_tag", "measurement_names"]
+
+FLOW = "flow_m3_s"
+TANK_PRESSURE = "tank_pressure_bar"
+
+
+def station_tag(station_name: str, role: str) -> str:
+    """Tag name of a per-station signal: ``station_tag("NPS2", "run") == "nps2_run"``."""
+    return f"{station_name.lower()}_{role}"
+
+
+def route_tag(km: float) -> str:
+    """Tag name of the pressure transmitter at a route point: ``route_76km_pressure_bar``."""
+    return f"route_{km:g}km_pressure_bar".replace(".", "p")
+
+
+def measurement_names(pipeline: PipelineConfig) -> list[str]:
+    """Every measured signal of the line, in the order of the register map."""
+    names = [FLOW]
+    for s in pipeline.stations:
+        names += [station_tag(s.name, r) for r in ("suction_pressure_bar", "discharge_pressure_bar", "speed")]
+    names += [route_tag(km) for km in pipeline.route_points_km]
+    names.append(TANK_PRESSURE)
+    return names
