@@ -14,7 +14,8 @@ COPY oilpipe ./oilpipe
 COPY controller ./controller
 COPY plant_sim ./plant_sim
 # Wheels for the project and every dependency; the final stage installs from them with no compiler.
-RUN pip wheel --wheel-dir /wheels .
+RUN pip wheel --wheel-dir /wheels . \
+    && sha256sum /wheels/*.whl > /wheels.sha256
 
 FROM ${PYTHON_IMAGE}
 ARG OILPIPE_VERSION
@@ -22,6 +23,10 @@ ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     OILPIPE_CONFIG_DIR=/etc/oilpipe \
     MPLCONFIGDIR=/tmp/matplotlib
+# The wheels' checksums: a record of what is installed and, being a COPY (content-hashed),
+# what makes a layer cache redo the install when the wheels change. Buildah (podman 4.3) keys
+# the RUN below on its text only, not on the content of the stage it mounts.
+COPY --from=build /wheels.sha256 /usr/local/share/oilpipe/wheels.sha256
 # The wheels are bind-mounted from the build stage for this one step only: a COPY of them
 # would stay in the image as a layer of its own (~90 MB) even after an `rm -rf /wheels`.
 RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \

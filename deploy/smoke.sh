@@ -28,6 +28,7 @@ readonly REPO
 readonly VERSION="0.1.0"
 readonly IMAGE="localhost/oilpipe:${VERSION}"
 readonly BASE_IMAGE="localhost/oilpipe-base:bookworm"
+readonly BUILD_STAGE_IMAGE="localhost/oilpipe-build:${VERSION}"
 readonly SUITE="bookworm"
 readonly MIRROR="${DEBIAN_MIRROR:-http://deb.debian.org/debian}"
 readonly HOST_CA_BUNDLE="/etc/ssl/certs/ca-certificates.crt"
@@ -45,6 +46,7 @@ declare -a SUMMARY=()
 log() { printf '[smoke %s] %s\n' "$(date +%H:%M:%S)" "$*"; }
 pass() { SUMMARY+=("PASS  $*"); log "PASS $*"; }
 skip() { SUMMARY+=("SKIP  $*"); log "SKIP $*"; }
+info() { SUMMARY+=("INFO  $*"); log "INFO $*"; }
 fail() { SUMMARY+=("FAIL  $*"); log "FAIL $*"; FAILED=1; }
 die() { log "ERROR $*"; exit 1; }
 
@@ -162,18 +164,33 @@ base_python="$(pm run --rm --pull=never --network none "$BASE_IMAGE" python --ve
 log "base: ${base_python}, $(pm image inspect --format '{{.Size}}' "$BASE_IMAGE" | awk '{ printf "%.0f MB", $1 / 1e6 }')"
 
 # --- 2. the image ------------------------------------------------------------------------
-# --format docker keeps the HEALTHCHECK (the OCI format has no field for it).
+# --format docker keeps the HEALTHCHECK (the OCI format has no field for it). The build stage
+# is tagged too, so that the images a rebuild supersedes can be removed by id (with their
+# untagged layers) and the store does not grow run after run; the layer cache stays.
 t0=$(date +%s)
+old_ids=()
+for ref in "$IMAGE" "$BUILD_STAGE_IMAGE"; do
+    old_ids+=("$(pm image inspect --format '{{.Id}}' "$ref" 2>/dev/null || true)")
+done
+build=(pm build --isolation=chroot --format docker --layers --pull=never
+    --build-arg "PYTHON_IMAGE=${BASE_IMAGE}" -f "${REPO}/Dockerfile")
 log "build ${IMAGE} from Dockerfile (log: ${LOG_DIR}/build.log)"
-if ! pm build --isolation=chroot --format docker --layers --pull=never \
-    --build-arg "PYTHON_IMAGE=${BASE_IMAGE}" \
-    -t "$IMAGE" -f "${REPO}/Dockerfile" "$REPO" >"${LOG_DIR}/build.log" 2>&1; then
+if ! { "${build[@]}" --target build -t "$BUILD_STAGE_IMAGE" "$REPO" \
+    && "${build[@]}" -t "$IMAGE" "$REPO"; } >"${LOG_DIR}/build.log" 2>&1; then
     tail -n 30 "${LOG_DIR}/build.log" >&2
     die "podman build failed: see ${LOG_DIR}/build.log"
 fi
 BUILD_TIME="$(elapsed "$t0")"
-grep -E '^(STEP|COMMIT|Successfully)' "${LOG_DIR}/build.log" | sed 's/^/    /' || true
-log "build: done in ${BUILD_TIME}"
+grep -E '^(Successfully (built|tagged))' "${LOG_DIR}/build.log" | sort -u | sed 's/^/    /' || true
+cached="$(grep -c '^--> Using cache' "${LOG_DIR}/build.log" || true)"
+for old in "${old_ids[@]}"; do
+    [[ -n "$old" ]] || continue
+    if [[ "$old" != "$(pm image inspect --format '{{.Id}}' "$IMAGE")" \
+        && "$old" != "$(pm image inspect --format '{{.Id}}' "$BUILD_STAGE_IMAGE")" ]]; then
+        pm rmi "$old" >/dev/null 2>&1 || true  # superseded; kept if a container still uses it
+    fi
+done
+log "build: done in ${BUILD_TIME} (${cached} steps from the layer cache)"
 
 # --- 3. image checks ---------------------------------------------------------------------
 t_run=$(date +%s)
@@ -181,6 +198,8 @@ user="$(pm image inspect --format '{{.Config.User}}' "$IMAGE")"
 if [[ "$user" == "10001:10001" ]]; then pass "image USER is ${user}"; else fail "image USER is '${user}', not 10001:10001"; fi
 health="$(pm image inspect --format '{{if .HealthCheck}}{{json .HealthCheck.Test}}{{end}}' "$IMAGE")"
 if [[ "$health" == *"9100/health"* ]]; then pass "image HEALTHCHECK probes ${HEALTH_URL}"; else fail "image HEALTHCHECK missing or not on /health: '${health}'"; fi
+# the same command without its leading "CMD", the form `podman run --health-cmd` takes
+health_cmd="$(pm image inspect --format '{{if .HealthCheck}}{{json (slice .HealthCheck.Test 1)}}{{end}}' "$IMAGE")"
 size_mb="$(pm image inspect --format '{{.Size}}' "$IMAGE" | awk '{ printf "%.0f", $1 / 1e6 }')"
 layers="$(pm image inspect --format '{{len .RootFS.Layers}}' "$IMAGE")"
 # Inside the image: uid, gid, build tools found, entries in /etc/oilpipe, /wheels, subcommands.
@@ -260,7 +279,7 @@ elif ((plant_ok)); then
     log "run ${CONTROLLER}: oilpipe ${ctl_args[*]}"
     # the image's own HEALTHCHECK command, run on demand (no systemd here for podman's timers)
     pm run -d --name "$CONTROLLER" --network "container:${PLANT}" "${common[@]}" \
-        --health-cmd "$health" --health-interval disable --health-retries 3 --health-timeout 3s \
+        --health-cmd "$health_cmd" --health-interval disable --health-retries 3 --health-timeout 3s \
         "$IMAGE" "${ctl_args[@]}" >/dev/null
     ctl_ok=0
     for _ in $(seq 1 60); do
@@ -271,10 +290,22 @@ elif ((plant_ok)); then
     done
     if ((ctl_ok)); then
         pass "controller container running, image HEALTHCHECK healthy"
-        if out="$(in_netns -c "import urllib.request as u; r = u.urlopen('${HEALTH_URL}', timeout=3); print(r.status, r.read(200).decode(errors='replace').strip())" 2>&1)"; then
-            pass "controller ${HEALTH_URL}: ${out}"
+        # /health and /readyz must answer 200 (ready: the controller's Modbus link to the plant
+        # is up and its cycles are healthy); /ready (what the Kubernetes manifest probes) and
+        # /metrics are reported.
+        probe_rc=0
+        out="$(in_netns /smoke/http_probe.py "${HEALTH_URL%/health}" /health /readyz '?/ready' '?/metrics' 2>&1)" || probe_rc=$?
+        while IFS= read -r line; do
+            if [[ "$line" == *"(informational)"* ]]; then info "controller ${line}"
+            elif [[ "$line" == GET*" -> 200"* ]]; then pass "controller ${line}"
+            else fail "controller ${line}"; fi
+        done <<<"$out"
+        if ((probe_rc)); then fail "controller health probe exited ${probe_rc}"; fi
+        # the loop closed: the controller's writes reach the plant (its heartbeat register moves)
+        if out="$(in_netns /smoke/modbus_probe.py 127.0.0.1 "$MODBUS_PORT" --heartbeat 2>&1)"; then
+            pass "plant sees the controller: ${out##*$'\n'}"
         else
-            fail "controller ${HEALTH_URL}: ${out}"
+            fail "plant does not see the controller: ${out//$'\n'/; }"
         fi
         ctl_user="$(pm exec "$CONTROLLER" id -u):$(pm exec "$CONTROLLER" id -g)"
         if [[ "$ctl_user" == 10001:10001 ]]; then pass "controller process runs as ${ctl_user}"; else fail "controller process runs as ${ctl_user}"; fi

@@ -28,6 +28,7 @@ __all__ = [
     "LimitsConfig",
     "NumericsConfig",
     "DriveConfig",
+    "MocConfig",
     "PlantConfig",
     "default_config_dir",
     "load_toml_model",
@@ -191,6 +192,43 @@ class NumericsConfig(Frozen):
     colebrook_tolerance: float = Field(1e-10, gt=0.0, le=1e-3)
 
 
+class MocConfig(Frozen):
+    """Grid and options of the transient (MOC) plant.
+
+    The grid runs at Courant number 1. Its time step is ``time_step_s``, or
+    follows from ``reaches_per_section`` (reaches in the longest section).
+    With ``sync_cycle_s`` set, the step is rounded so that a whole number of
+    steps fills that control cycle, and each section's wave speed is adjusted
+    so that its reaches stay at Courant 1 (the classical wave-speed
+    adjustment); the adjustment must stay within
+    ``max_wave_speed_adjustment``. With the defaults the study line gets
+    167 reaches per 100 km section, 0.5 s steps and c = 1197.6 m/s
+    (L/c = 167 s exactly, -0.033 % from 1198 m/s).
+    """
+
+    reaches_per_section: int | None = Field(
+        None, ge=1, le=100_000, description="reaches in the longest section [-]; None: from time_step_s"
+    )
+    time_step_s: float = Field(0.5, gt=0.0, le=60.0, description="target MOC time step [s]")
+    sync_cycle_s: float | None = Field(
+        2.0, gt=0.0, le=60.0, description="cycle the step must divide [s]; None: no wave-speed adjustment"
+    )
+    max_wave_speed_adjustment: float = Field(
+        0.005, ge=0.0, le=0.2, description="largest relative change of c allowed to fit the grid [-]"
+    )
+    unsteady_friction: Literal["quasi_steady", "brunone"] = "quasi_steady"
+    brunone_k: float | None = Field(
+        None, ge=0.0, le=1.0, description="Brunone coefficient [-]; None: Vardy's sqrt(C*)/2 from Re"
+    )
+    cavitation: Literal["dvcm", "flag"] = "dvcm"
+    vapour_pressure_bar: float = Field(
+        0.3, ge=0.0, le=10.0, description="vapour pressure of the oil [bar abs] (assumed; the study gives none)"
+    )
+    event_merge_gap_s: float = Field(
+        2.0, ge=0.0, le=3600.0, description="a node back at vapour pressure within this gap continues its event [s]"
+    )
+
+
 class DriveConfig(Frozen):
     """Variable-speed drives of the stations (the station PLC's speed ramp)."""
 
@@ -204,6 +242,7 @@ class PlantConfig(Frozen):
 
     pipeline: PipelineConfig = PipelineConfig()
     drives: DriveConfig = DriveConfig()
+    moc: MocConfig = MocConfig()
     limits: LimitsConfig = LimitsConfig()
     numerics: NumericsConfig = NumericsConfig()
     plant_model: Literal["lumped", "moc"] = "lumped"

@@ -38,6 +38,16 @@ from oilpipe.scenarios import (
 )
 from oilpipe.signals import measurement_names
 from plant_sim.model import PlantOutputs, make_plant
+from plant_sim.plc import (
+    PlcConfig,
+    StationCommand,
+    StationPlcs,
+    SupervisorCommands,
+    TripCause,
+    load_plc_config,
+    station_inputs,
+    step_with_plcs,
+)
 from plant_sim.sensors import Sensors, true_signals
 
 __all__ = ["RunRecord", "run_scenario", "evaluate", "write_outputs", "Progress"]
@@ -111,6 +121,7 @@ def run_scenario(
     settings: ControllerSettings,
     controller: str,
     progress: Progress | None = None,
+    plc: PlcConfig | None = None,
 ) -> RunRecord:
     """Run one scenario with one operating controller; returns the per-cycle record."""
     cfg = plant_config.model_copy(update={"plant_model": scenario.plant_model})
@@ -128,17 +139,17 @@ def run_scenario(
         plant.set_viscosity(nu0)
         core.take_over(point.speeds, (True, True), Mode.AUTO, 0.0)
     sensors = Sensors(scenario.noise, measurement_names(cfg.pipeline))
-    tripped: set[int] = set()
+    out = plant.outputs
+    # The station PLCs stand between the core and the drives, as in the plant process.
+    plcs = StationPlcs(plc or load_plc_config(), cfg, tuple(out.running), tuple(out.speeds))
     record = RunRecord(controller=controller, scenario=scenario, plant=cfg)
     n = scenario.cycles
     moments = sorted({min(n - 1, int(round(f * (n - 1)))) for f in PROFILE_MOMENTS_FRACTIONS})
     events = sorted(scenario.events, key=lambda e: e.t_s)
     next_event = 0
     wall0 = time.perf_counter()
-    out = plant.outputs
     for k in range(n):
         t = k * dt
-        plant.set_viscosity(scenario.viscosity_at(t))
         sp = scenario.setpoint_at(t)
         if sp != core.op.setpoint_m3_s:
             core.set_setpoint(sp)
@@ -148,7 +159,7 @@ def run_scenario(
             if isinstance(ev, SensorFaultEvent):
                 sensors.add_fault(ev)
             elif isinstance(ev, StationTripEvent):
-                tripped.add(_station_index(cfg, ev.station))
+                plcs.trip(_station_index(cfg, ev.station), TripCause.EXTERNAL)
             elif isinstance(ev, ModeEvent):
                 core.command(ev.mode, t, user="scenario")
             elif isinstance(ev, ManualSpeedEvent):
@@ -158,8 +169,6 @@ def run_scenario(
             # plant_fault events concern the plant process (HIL) and do nothing offline
         readings = sensors.read(true_signals(out, cfg.pipeline), t)
         res = core.step(readings, t)
-        for i, run in enumerate(res.run):
-            plant.set_running(i, run and i not in tripped)
         record.rows.append(_row(t, out, readings, res))
         record.transitions += [
             {"t_s": tr.t_s, "from": str(tr.source), "to": str(tr.target), "reason": tr.reason, "by": tr.by}
@@ -167,7 +176,12 @@ def run_scenario(
         ]
         if k in moments:
             record.profiles.append(_profile_with_suctions(out, line))
-        out = plant.step(res.speeds, dt)
+        commands = SupervisorCommands(
+            heartbeat=k + 1,
+            stations=tuple(StationCommand(run=r, speed_setpoint=v) for r, v in zip(res.run, res.speeds, strict=True)),
+        )
+        out = step_with_plcs(plant, plcs, commands, dt, scenario.viscosity_at(t))
+        plcs.scan_interlocks(out.time_s, dt, station_inputs(out))
         if progress is not None:
             progress(k + 1, n)
     record.wall_s = time.perf_counter() - wall0

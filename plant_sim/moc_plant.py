@@ -135,14 +135,14 @@ class MocPlant:
         moc: MocConfig | None = None,
     ):
         self.config = config
-        self.moc = moc if moc is not None else MocConfig()
+        self.moc = moc if moc is not None else config.moc
         self.line = Line.from_config(config)
         p = config.pipeline
         self._bounds = [s.position_km * 1e3 for s in p.stations] + [p.length_m]
         self.grid = build_grid(self._bounds, p.wave_speed_m_s, p.area_m2, p.density_kg_m3, p.elevation_m, self.moc)
         n_st = len(p.stations)
         self._speeds = tuple(float(v) for v in speeds) if speeds is not None else (0.0,) * n_st
-        self._running = tuple(s > 0.0 for s in self._speeds) if speeds is not None else (True,) * n_st
+        self._running = tuple(s > 0.0 for s in self._speeds)
         self._nu = p.viscosity_m2_s
         self._time = 0.0
         self._steps = 0

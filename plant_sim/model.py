@@ -79,7 +79,7 @@ class LumpedPlant:
         self.line = Line.from_config(config)
         n_st = len(config.pipeline.stations)
         self._speeds = tuple(speeds) if speeds is not None else (0.0,) * n_st
-        self._running = tuple(s > 0.0 for s in self._speeds) if speeds is not None else (True,) * n_st
+        self._running = tuple(s > 0.0 for s in self._speeds)
         self._flow = float(flow_m3_s)
         self._nu = config.pipeline.viscosity_m2_s
         self._time = 0.0

@@ -44,6 +44,8 @@ __all__ = [
     "DriveCommand",
     "WriteBack",
     "StationPlcs",
+    "station_inputs",
+    "step_with_plcs",
 ]
 
 Speed = Annotated[float, Field(ge=0.0, le=2.0)]
@@ -330,3 +332,26 @@ class StationPlcs:
                     self.trip(k, TripCause.SUCTION_LOW)
             else:
                 s.suction_low_since_s = None
+
+
+def station_inputs(out) -> tuple[StationInputs, ...]:
+    """The station transmitters the PLCs see, from a plant's outputs (``PlantOutputs``)."""
+    return tuple(
+        StationInputs(speed=n, suction_bar=s, discharge_bar=d)
+        for n, s, d in zip(out.speeds, out.suction_bar, out.discharge_bar, strict=True)
+    )
+
+
+def step_with_plcs(plant, plcs: StationPlcs, commands: SupervisorCommands, dt_s: float, viscosity_m2_s: float):
+    """One cycle of the station side: PLC command scan, model step, returns the new outputs.
+
+    The same sequence for the plant process and the offline study, so the two
+    cannot drift apart; call :meth:`StationPlcs.scan_interlocks` on the result
+    after any events of the cycle.
+    """
+    t0 = plant.outputs.time_s
+    drive = plcs.scan_commands(t0, dt_s, commands, station_inputs(plant.outputs))
+    for k, running in enumerate(drive.running):
+        plant.set_running(k, running)
+    plant.set_viscosity(viscosity_m2_s)
+    return plant.step(drive.speed_targets, dt_s)

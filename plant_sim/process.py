@@ -71,11 +71,12 @@ from plant_sim.model import PlantOutputs, make_plant
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,
-    StationInputs,
     StationPlcs,
     SupervisorCommands,
     TripCause,
     load_plc_config,
+    station_inputs,
+    step_with_plcs,
 )
 from plant_sim.sensors import ActiveFault, Sensors, true_signals
 
@@ -251,26 +252,15 @@ class PlantCore:
             ),
         )
 
-    @staticmethod
-    def _inputs(out: PlantOutputs) -> tuple[StationInputs, ...]:
-        return tuple(
-            StationInputs(speed=n, suction_bar=s, discharge_bar=d)
-            for n, s, d in zip(out.speeds, out.suction_bar, out.discharge_bar, strict=True)
-        )
-
     def step(self, commands: Mapping[str, object], overruns: int = 0) -> StepResult:
         """Advance one cycle with the supervisor's ``commands`` (tag name -> engineering value)."""
         while self._pending:
             self._pending.popleft()()
-        t0, dt = self.time_s, self.cycle_s
-        drive = self.plcs.scan_commands(t0, dt, self._supervisor(commands), self._inputs(self.plant.outputs))
-        for k, running in enumerate(drive.running):
-            self.plant.set_running(k, running)
-        self.plant.set_viscosity(self.viscosity_at(t0))
-        out = self.plant.step(drive.speed_targets, dt)
+        dt = self.cycle_s
+        out = step_with_plcs(self.plant, self.plcs, self._supervisor(commands), dt, self.viscosity_at(self.time_s))
         self.step_count += 1
         fired = self._fire_events(out.time_s)
-        self.plcs.scan_interlocks(out.time_s, dt, self._inputs(out))
+        self.plcs.scan_interlocks(out.time_s, dt, station_inputs(out))
         return self._result(overruns, fired)
 
     def _fire_events(self, t_s: float) -> tuple[PlantFaultEvent, ...]:

@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from controller.mpc.design_model import study_single_input_model
-from controller.mpc.kalman import InnovationMonitor, KalmanFilter, chi2_quantile, offset_free_detectable
+from controller.mpc.kalman import (
+    InnovationMonitor,
+    KalmanFilter,
+    chi2_quantile,
+    offset_free_detectable,
+)
 
 
 def _filter():

@@ -234,7 +234,7 @@ def test_cycle_that_is_not_a_whole_number_of_steps_carries_the_remainder():
 
 def test_starts_from_the_lumped_rest_profile():
     moc, lumped = MocPlant(CFG).outputs, LumpedPlant(CFG).outputs
-    assert moc.running == lumped.running == (True, True)
+    assert moc.running == lumped.running == (False, False)
     assert moc.speeds == lumped.speeds == (0.0, 0.0)
     # Interpolated between MOC nodes, where the floor at atmospheric puts a kink: 1e-3 bar, not exact.
     np.testing.assert_allclose(moc.profile.pressure_bar, lumped.profile.pressure_bar, atol=1e-3)

@@ -117,6 +117,10 @@ class AdaptiveMpc:
         self._speeds_last: tuple[float, ...] | None = None
         self._posterior_last: np.ndarray | None = None
         self._posterior_var_last = 0.0
+        self._cusum_hi = 0.0
+        self._cusum_lo = 0.0
+        self._jumps = 0
+        self._settled = 0
         self._frame_setpoint: float | None = None
         self._nu_hat = self._nu_nominal
         self._nu_lin = self._nu_nominal
@@ -265,6 +269,7 @@ class AdaptiveMpc:
         self.kf.set_model(A=np.array([[model.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(model))
         self._posterior_last = None  # the RLS regression needs one cycle in the same frame
         self._cycles_since_relin = 0
+        self._settled = 0
         self._detectable = offset_free_detectable(self.kf.A, self.kf.C, 1) and 0.0 < model.a < 1.0
 
     def _reset_rls(self, model: DesignModel) -> None:
@@ -338,6 +343,7 @@ class AdaptiveMpc:
             self._frame_setpoint = None
             self._posterior_last = None
             relin = relin or "local"
+        self._settled += 1
         # Time update over the cycles since the last observation (speeds interpolated over a gap).
         m = self.model
         n_lin = np.asarray(m.speeds)
@@ -347,13 +353,14 @@ class AdaptiveMpc:
             a_ = s0 + (s1 - s0) * j / cycles
             b_ = s0 + (s1 - s0) * (j + 1) / cycles
             self.kf.predict(np.concatenate([a_ - n_lin, b_ - n_lin, [1.0]]))
-        prior = self.kf.x.copy()
         # Measurement update, gated; the NIS goes to the monitor either way.
         kf_updated, nis, outlier = False, math.nan, False
         if flow_ok and cycles > 0:
             upd = self.kf.update([y - m.flow_m3_s], gate=ks.outlier_gate)
             nis, kf_updated, outlier = upd.nis, upd.applied, not upd.applied
             self.monitor.push(upd.nis)
+            if upd.applied:
+                self._jump_test(float(upd.innovation[0]) / math.sqrt(float(upd.innovation_cov[0, 0])))
         # RLS on a, at an operating point, one cycle after the last one in the same frame.
         rls_reason = "not_operating_point"
         if m.is_operating_point and self.rls is not None:
@@ -363,7 +370,13 @@ class AdaptiveMpc:
                 phi = float(self._posterior_last[0])
                 d_prev = float(self._posterior_last[1])
                 target = y - m.flow_m3_s - (m.b_old @ (s0 - n_lin) + m.b_new @ (s1 - n_lin) + m.c) - d_prev
-                learn = flow_ok and not outlier and not self.monitor.fault
+                rs = self.settings.rls
+                # Learn only where the regression holds: d_hat settled (it is subtracted from the target),
+                # and the flow within the range where the linear model is valid.
+                valid = (abs(phi) <= rs.validity_fraction * m.flow_m3_s and self._settled >= rs.settle_cycles
+                         and float(np.max(np.abs(s1 - n_lin))) <= rs.speed_validity
+                         and float(np.max(np.abs(s0 - n_lin))) <= rs.speed_validity)
+                learn = flow_ok and not outlier and not self.monitor.fault and valid
                 floor = self.settings.rls.excitation_sigmas * math.sqrt(max(self._posterior_var_last, 0.0))
                 res = self.rls.update([phi], target, learn=learn, noise_floor=floor)
                 rls_reason = res.reason
@@ -372,7 +385,6 @@ class AdaptiveMpc:
                     self.model = new
                     self.kf.set_model(A=np.array([[new.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(new))
                     self._detectable = offset_free_detectable(self.kf.A, self.kf.C, 1) and 0.0 < new.a < 1.0
-        del prior
         self._posterior_last = self.kf.x.copy() if (kf_updated and self.model.is_operating_point) else None
         self._posterior_var_last = float(self.kf.P[0, 0])
         # Viscosity estimate from the steady flow the model expects at these speeds, and re-linearisation.
@@ -395,6 +407,26 @@ class AdaptiveMpc:
         self._update_bias(pv, speeds)
         self._t_last, self._speeds_last = pv.t_s, speeds
         return _Observation(speeds, kf_updated, nis, outlier, rls_reason, relin)
+
+    def _jump_test(self, z: float) -> None:
+        """Two-sided CUSUM on the normalised innovation; an alarm re-opens the disturbance covariance.
+
+        The quiet Q_f[d, d] keeps the meter noise away from the pumps, but it
+        also makes d_hat slow after a real step (a viscosity jump). A lasting
+        bias of the innovation is the signature of such a step: the CUSUM
+        finds it within a few cycles, and raising P[d, d] lets the filter
+        take the new level at once, instead of over minutes.
+        """
+        ks = self.settings.kalman
+        if ks.jump_disturbance_variance == 0.0:
+            return
+        self._cusum_hi = max(0.0, self._cusum_hi + z - ks.jump_cusum_drift)
+        self._cusum_lo = max(0.0, self._cusum_lo - z - ks.jump_cusum_drift)
+        if max(self._cusum_hi, self._cusum_lo) > ks.jump_cusum_threshold:
+            self._cusum_hi = self._cusum_lo = 0.0
+            self.kf.P[1, 1] = max(self.kf.P[1, 1], ks.jump_disturbance_variance)
+            self._jumps += 1
+            self._settled = 0
 
     def _update_bias(self, pv: ProcessValues, speeds) -> None:
         """Measured minus modelled pressure, filtered: corrects the rows that have a transmitter."""
@@ -503,6 +535,7 @@ class AdaptiveMpc:
             "setpoint_unreachable": bool(self._unreachable),
             "detectable": bool(self._detectable),
             "estimator_fault": bool(self._fault_cycles > 0),
+            "disturbance_jumps": float(self._jumps),
         }
         if target is not None:
             diag["target_flow_m3_s"] = float(target.flow_m3_s)

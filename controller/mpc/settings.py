@@ -30,14 +30,15 @@ class KalmanSettings(Frozen):
     The study's Q_f = diag(1e-6, 1e-7) lets the disturbance state follow the
     meter noise: on ``paper`` it reacts in 18 s but feeds the noise to the
     pumps, and the operating-phase IAE (9.7 m^3) is above the tuned PI's
-    (5.9 m^3). The defaults here, diag(1e-8, 1e-9), keep the flow inside
-    the band through the jump with d_hat at 90 % in about 90 s and about
-    half the IAE; see docs/performance-mpc.md for both runs.
+    (5.9 m^3). The defaults here, diag(1e-8, 3e-10), keep that noise away
+    from the pumps, and a CUSUM test on the innovation re-opens the
+    disturbance covariance when a real step arrives, so d_hat still takes a
+    viscosity jump within about a minute; see docs/performance-mpc.md.
     """
 
     process_noise_flow: float = Field(1e-8, gt=0.0, le=1.0, description="Q_f[0,0] [(m^3/s)^2]; study 1e-6")
     process_noise_disturbance: float = Field(
-        1e-9, gt=0.0, le=1.0, description="Q_f[1,1] [(m^3/s)^2]; study 1e-7"
+        3e-10, gt=0.0, le=1.0, description="Q_f[1,1] [(m^3/s)^2]; study 1e-7"
     )
     measurement_noise: float = Field(2.5e-5, gt=0.0, le=1.0, description="R_f [(m^3/s)^2]")
     initial_flow_variance: float = Field(2.5e-5, gt=0.0, le=1.0, description="P0[0,0] [(m^3/s)^2]")
@@ -48,6 +49,16 @@ class KalmanSettings(Frozen):
     nis_window: int = Field(20, ge=5, le=10000, description="cycles in the windowed NIS test [-]")
     nis_window_probability: float = Field(
         0.999999, gt=0.5, lt=1.0, description="chi-square quantile of the windowed NIS fault test [-]"
+    )
+    jump_cusum_drift: float = Field(
+        0.5, ge=0.0, le=10.0, description="CUSUM allowance k on the normalised innovation [-]"
+    )
+    jump_cusum_threshold: float = Field(
+        8.0, gt=0.0, le=1000.0, description="CUSUM alarm h: a lasting innovation bias = a disturbance step [-]"
+    )
+    jump_disturbance_variance: float = Field(
+        1e-6, ge=0.0, le=1.0,
+        description="on a CUSUM alarm P[d, d] is raised to at least this (0: off) [(m^3/s)^2]",
     )
     fault_reinit_cycles: int = Field(
         30, ge=1, le=100000, description="a fault this long re-initialises the filter from the meter [cycles]"
@@ -65,6 +76,16 @@ class RlsSettings(Frozen):
     excitation_sigmas: float = Field(
         2.5, ge=0.0, le=10.0,
         description="also require |dQ_hat| above this many posterior std of dQ_hat (noise is not excitation) [-]",
+    )
+    settle_cycles: int = Field(
+        30, ge=0, le=100000,
+        description="no learning this long after a frame change or a disturbance step (d_hat still moving) [cycles]",
+    )
+    validity_fraction: float = Field(
+        0.03, gt=0.0, le=1.0, description="learn only within Q_lin * (1 +- this): the linear model's range [-]"
+    )
+    speed_validity: float = Field(
+        0.05, gt=0.0, le=1.0, description="... and with every speed within n_lin +- this [-]"
     )
     initial_covariance: float = Field(10.0, gt=0.0, le=1e6, description="P0 of a [1/(m^3/s)^2]")
     covariance_min: float = Field(1.0, gt=0.0, le=1e6, description="trace floor (keeps it able to track) [1/(m^3/s)^2]")

@@ -358,13 +358,15 @@ class ControlCycle:
             self._link_was_up = link_up
         busy = self._busy is not None and not self._busy.done()
         if view is not None and not busy:
+            newly_local = False
             for k, name in enumerate(self.stations):
+                newly_local |= view.local[k] and f"{name}_local" not in self._alarms
                 self._alarm(f"{name}_local", view.local[k], f"{name} in local mode (station watchdog or release)",
                             t_s, events)
                 self._alarm(f"{name}_tripped", view.tripped[k], f"{name} tripped", t_s, events)
                 self._alarm(f"{name}_cutback", view.cutback[k], f"{name} discharge-pressure cut-back active",
                             t_s, events)
-            if any(view.local):
+            if newly_local:
                 tr = self.core.modes.fall_back("hold", "stations in local mode", t_s)
                 if tr:
                     self._transition_events([tr], events)

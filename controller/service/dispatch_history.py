@@ -3,7 +3,8 @@
 asyncua's ``HistorySQLite`` deletes the values older than the retention
 period on every insert, with a scan of the whole table each time (at a 2 s
 cycle, a week of one variable is 300 000 rows). :class:`PrunedHistorySQLite`
-keeps its table layout and reads (so ``HistoryRead`` works as asyncua
+keeps its table layout and reads, names the tables of string node ids
+(``2_s_Pipeline.Flow``; asyncua's own names fail its injection check), (so ``HistoryRead`` works as asyncua
 documents) but indexes ``SourceTimestamp``, prunes once per
 ``prune_interval_s``, and runs SQLite in WAL mode with ``synchronous=NORMAL``
 so a commit per value costs no fsync.
@@ -36,6 +37,14 @@ class PrunedHistorySQLite(HistorySQLite):
         self.prune_interval_s = prune_interval_s
         self._last_prune: dict[ua.NodeId, float] = {}
         self.saved = 0
+
+    def _get_table_name(self, node_id: ua.NodeId) -> str:
+        # asyncua names the table after repr(Identifier), whose quotes its own check refuses for string ids.
+        ident = node_id.Identifier
+        if isinstance(ident, str):
+            safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in ident)
+            return f"{node_id.NamespaceIndex}_s_{safe}"
+        return super()._get_table_name(node_id)
 
     async def init(self) -> None:
         await super().init()

@@ -50,7 +50,7 @@ class ModbusDriver:
 
     def _bound(self) -> float:
         """Longest a request may take, retries included. [s]"""
-        return self.timeout_s * (self.retries + 1) + 0.25
+        return self.timeout_s * (self.retries + 1) * 1.1 + 0.01
 
     async def connect(self) -> None:
         await self.close()
@@ -63,7 +63,7 @@ class ModbusDriver:
             reconnect_delay_max=0,
         )
         try:
-            ok = await asyncio.wait_for(client.connect(), timeout=self.timeout_s + 0.5)
+            ok = await asyncio.wait_for(client.connect(), timeout=self.timeout_s * 2 + 0.05)
         except (TimeoutError, OSError, ModbusException) as exc:
             client.close()
             raise LinkError("connection", f"connect to {self.host}:{self.port}: {exc or type(exc).__name__}") from None

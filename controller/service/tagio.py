@@ -194,7 +194,7 @@ class TagInterface:
 
     async def close(self) -> None:
         await self._close_quietly()
-        self._set_available(False, "closed")
+        self.available = False
 
     # ---------------------------------------------------------------- the fetch
     async def refresh(self) -> bool:

@@ -1,8 +1,10 @@
 """Smoke probe: read the plant's input registers over Modbus TCP, twice, and check them.
 
-Run inside the oilpipe image (it has pymodbus):  python modbus_probe.py HOST PORT
+Run inside the oilpipe image (it has pymodbus):  python modbus_probe.py HOST PORT [--heartbeat]
 Prints one line with the decoded values; exits 1 when the plant does not answer, a read
-fails, or the simulation clock does not advance between the two reads.
+fails, or the simulation clock does not advance between the two reads. With --heartbeat it
+also watches the supervisory heartbeat (holding register 4) for up to 10 s and fails unless
+it changes: proof that a controller is writing to the plant.
 Addresses: docs/register-map.md (input registers, unit id 1, FLOAT32/UINT32 high word first).
 """
 
@@ -33,9 +35,33 @@ def read(client: ModbusTcpClient) -> list[int]:
     return list(rr.registers)
 
 
+def heartbeat(client: ModbusTcpClient) -> str:
+    """Watch holding register 4 (heartbeat) until it changes; 5-6 are the mode requests."""
+
+    def hr() -> list[int]:
+        rr = client.read_holding_registers(0, count=8, device_id=UNIT)
+        if rr.isError():
+            raise RuntimeError(f"read_holding_registers failed: {rr}")
+        return list(rr.registers)
+
+    first = hr()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        now = hr()
+        if now[4] != first[4]:
+            return (
+                f"controller heartbeat {first[4]} -> {now[4]},"
+                f" mode requests NPS-1 {now[5]} NPS-2 {now[6]} (1 = remote)"
+            )
+    raise RuntimeError(f"heartbeat stayed at {first[4]} for 10 s: no controller writes")
+
+
 def main(argv: list[str]) -> int:
-    host = argv[1] if len(argv) > 1 else "127.0.0.1"
-    port = int(argv[2]) if len(argv) > 2 else 5020
+    args = [a for a in argv[1:] if not a.startswith("--")]
+    want_heartbeat = "--heartbeat" in argv[1:]
+    host = args[0] if args else "127.0.0.1"
+    port = int(args[1]) if len(args) > 1 else 5020
     client = ModbusTcpClient(host, port=port, timeout=3)
     deadline = time.monotonic() + 30
     while not client.connect():
@@ -47,6 +73,7 @@ def main(argv: list[str]) -> int:
         first = read(client)
         time.sleep(2.5)
         second = read(client)
+        beat = heartbeat(client) if want_heartbeat else ""
     except Exception as exc:  # noqa: BLE001 - report any client failure as a smoke failure
         print(f"modbus: {exc}", file=sys.stderr)
         return 1
@@ -61,6 +88,8 @@ def main(argv: list[str]) -> int:
         f" NPS-2 suction {f32(second, 8):.1f} bar,"
         f" quality_word 0x{second[18]:04x}"
     )
+    if beat:
+        print(beat)
     if not t1 > t0:
         print("modbus: the simulation clock did not advance", file=sys.stderr)
         return 1
