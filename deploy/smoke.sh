@@ -146,8 +146,13 @@ else
     # The build reaches the package index only through this machine's CA certificates.
     install -m 0644 "$HOST_CA_BUNDLE" "${ROOTFS}/etc/ssl/certs/ca-certificates.crt"
     printf '[global]\ncert = /etc/ssl/certs/ca-certificates.crt\n' >"${ROOTFS}/etc/pip.conf"
+    # slim: no package caches, manuals or translations (the licences in /usr/share/doc stay)
     rm -rf "${ROOTFS}"/var/cache/apt/archives/*.deb "${ROOTFS}"/var/lib/apt/lists/* \
-        "${ROOTFS}"/var/log/*.log "${ROOTFS}"/var/cache/debconf/*-old
+        "${ROOTFS}"/var/log/*.log "${ROOTFS}"/var/cache/debconf/*-old \
+        "${ROOTFS}"/usr/share/man/* "${ROOTFS}"/usr/share/info/*
+    find "${ROOTFS}/usr/share/locale" -mindepth 1 -maxdepth 1 ! -name locale.alias -exec rm -rf {} +
+    find "${ROOTFS}/usr/share/doc" -mindepth 1 ! -type d ! -name copyright -delete
+    find "${ROOTFS}/usr/share/doc" -mindepth 1 -type d -empty -delete
     tar --numeric-owner -C "$ROOTFS" -c . | pm import --quiet \
         --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
         --change 'ENV LANG=C.UTF-8' \
@@ -164,8 +169,8 @@ base_python="$(pm run --rm --pull=never --network none "$BASE_IMAGE" python --ve
 log "base: ${base_python}, $(pm image inspect --format '{{.Size}}' "$BASE_IMAGE" | awk '{ printf "%.0f MB", $1 / 1e6 }')"
 
 # --- 2. the image ------------------------------------------------------------------------
-# --format docker keeps the HEALTHCHECK (the OCI format has no field for it). The build stage
-# is tagged too, so that the images a rebuild supersedes can be removed by id (with their
+# --format docker keeps the HEALTHCHECK (the OCI format has no field for it). The build stage's
+# image is tagged too, so that the images a rebuild supersedes can be removed by id (with their
 # untagged layers) and the store does not grow run after run; the layer cache stays.
 t0=$(date +%s)
 old_ids=()
@@ -175,13 +180,15 @@ done
 build=(pm build --isolation=chroot --format docker --layers --pull=never
     --build-arg "PYTHON_IMAGE=${BASE_IMAGE}" -f "${REPO}/Dockerfile")
 log "build ${IMAGE} from Dockerfile (log: ${LOG_DIR}/build.log)"
-if ! { "${build[@]}" --target build -t "$BUILD_STAGE_IMAGE" "$REPO" \
-    && "${build[@]}" -t "$IMAGE" "$REPO"; } >"${LOG_DIR}/build.log" 2>&1; then
+if ! "${build[@]}" -t "$IMAGE" "$REPO" >"${LOG_DIR}/build.log" 2>&1; then
     tail -n 30 "${LOG_DIR}/build.log" >&2
     die "podman build failed: see ${LOG_DIR}/build.log"
 fi
+# the build stage's image: the last "--> ID" line before the final stage's first step
+stage_id="$(awk '/^\[2\/2\] STEP/ { print id; exit } /^--> [0-9a-f]+$/ { id = $2 }' "${LOG_DIR}/build.log")"
+if [[ -n "$stage_id" ]]; then pm tag "$stage_id" "$BUILD_STAGE_IMAGE" || true; fi
 BUILD_TIME="$(elapsed "$t0")"
-grep -E '^(Successfully (built|tagged))' "${LOG_DIR}/build.log" | sort -u | sed 's/^/    /' || true
+grep -E '^Successfully (built|tagged)' "${LOG_DIR}/build.log" | sed 's/^/    /' || true
 cached="$(grep -c '^--> Using cache' "${LOG_DIR}/build.log" || true)"
 for old in "${old_ids[@]}"; do
     [[ -n "$old" ]] || continue

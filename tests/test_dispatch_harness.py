@@ -107,7 +107,8 @@ class Rig:
     """Plant, instruments, core, handle and dispatch server: the service's cycle, stepped on demand."""
 
     def __init__(self, tmp: Path, *, setpoint: float = 0.55, running: bool = True, startup_s: float = 120.0,
-                 cycle_s: float = 2.0, operating: str = "pid", config: DispatchConfig | None = None, **cfg):
+                 cycle_s: float = 2.0, operating: str = "pid", config: DispatchConfig | None = None,
+                 noise: NoiseConfig | None = None, **cfg):
         self.tmp = tmp
         self.plant_cfg = PlantConfig()
         self.cycle_s = cycle_s
@@ -126,7 +127,7 @@ class Rig:
         else:
             self.plant = make_plant(self.plant_cfg)
         self.plant.set_viscosity(nu)
-        self.sensors = Sensors(NoiseConfig(seed=7), measurement_names(self.plant_cfg.pipeline))
+        self.sensors = Sensors(noise or NoiseConfig(seed=7), measurement_names(self.plant_cfg.pipeline))
         self.handle = ControllerHandle(self.core)
         self.server = DispatchServer(self.handle, self.plant_cfg, self.config)
         self.t = 0.0

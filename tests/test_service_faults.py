@@ -12,9 +12,22 @@ from __future__ import annotations
 import signal
 
 import pytest
-from test_service_support import ProcessSet, free_port, read_plant, service_toml, wait_until, write_scenario
+from test_service_support import (
+    ProcessSet,
+    free_port,
+    read_plant,
+    service_toml,
+    wait_until,
+    write_scenario,
+)
 
-from controller.service.historian import read_cycles, read_events, read_measurements, read_runs, replay_study_record
+from controller.service.historian import (
+    read_cycles,
+    read_events,
+    read_measurements,
+    read_runs,
+    replay_study_record,
+)
 from oilpipe.config import PlantConfig
 from oilpipe.scenarios import load_scenario
 from oilpipe.study import evaluate

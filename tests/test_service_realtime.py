@@ -33,7 +33,7 @@ WALL_CYCLE_S = 2.0 / SCALE
 WATCHDOG_WALL_S = 3 * WALL_CYCLE_S  # plant_sim.plc.PlcConfig.watchdog_cycles = 3
 PLANT = PlantConfig()
 RATE = PLANT.limits.speed_rate_max_per_cycle
-BUDGETS = "read_budget_s = 0.05\ncompute_budget_s = 0.1\nwrite_budget_s = 0.04\n"
+BUDGETS = "read_budget_s = 0.05\ncompute_budget_s = 0.08\nwrite_budget_s = 0.04\n"
 
 
 @pytest.fixture
@@ -49,17 +49,22 @@ def start_real_time(procs: ProcessSet, tmp):
     sc = write_scenario(tmp / "steady.toml", "steady", 86400.0)
     plant = procs.plant(sc, lockstep=False, time_scale=SCALE)
     cfg = service_toml(tmp / "service.toml", tmp, plant.modbus_port, lockstep=False, time_scale=SCALE,
-                       timeout_s=0.05, budgets=BUDGETS, reconnect_max_s=0.8)
+                       timeout_s=0.05, retries=0, budgets=BUDGETS, reconnect_max_s=0.8)
     ctl = procs.controller(cfg, "--controller", "mpc")
     db = tmp / "historian.sqlite"
-    wait_until(lambda: len(read_cycles(db)) >= 30 if db.exists() else False, 30, what="30 real-time cycles")
+    # The plant ran on its own before the controller came: its watchdog has the stations in local mode.
+    # The controller takes them back (hold, PID) and returns to Auto after 30 healthy cycles.
+    wait_until(lambda: db.exists() and len(rows := read_cycles(db)) >= 45 and all(r["mode"] == "Auto" for r in
+                                                                                   rows[-10:]),
+               40, 0.2, what="Auto after the take-over")
     return plant, ctl, db
 
 
 def test_link_dropped_for_30_s(procs, tmp_path):
     plant, ctl, db = start_real_time(procs, tmp_path)
     before = read_cycles(db)
-    assert all(r["mode"] == "Auto" for r in before)
+    assert before[0]["reason"] == "take over" or before[0]["mode"] == "Fallback"
+    assert all(r["mode"] == "Auto" for r in before[-10:])
     lags = np.array([r["start_lag_ms"] for r in before[1:]])
     assert np.percentile(lags, 99) < 20.0, f"start jitter p99 {np.percentile(lags, 99):.1f} ms"
     admin(plant, cmd="no_answer", duration_s=30.0 / SCALE)  # 30 model seconds without an answer
@@ -83,7 +88,8 @@ def test_link_dropped_for_30_s(procs, tmp_path):
     assert ("alarm_cleared", "plant link restored") in msgs
     # While the controller could not reach them, the stations' own watchdog held the plant in local mode.
     assert ("alarm", "NPS1 in local mode (station watchdog or release)") in msgs
-    fb = [e for e in events if e["kind"] == "mode_change" and e["data"]["to"] == "Fallback"]
+    fb = [e for e in events if e["kind"] == "mode_change" and e["data"]["to"] == "Fallback"
+          and e["t_s"] >= before[-1]["t_s"]]
     assert fb[0]["data"]["reason"] == "plant link lost"
     # Back from local without a bump: the first command after the link returned starts from the actual speed.
     meas = read_measurements(db)

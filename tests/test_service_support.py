@@ -62,11 +62,11 @@ def write_scenario(path: Path, name: str, duration_s: float, body: str = "", sta
 
 def service_toml(path: Path, tmp: Path, port: int, lockstep: bool = True, extra: str = "", io: str = "modbus",
                  opcua_endpoint: str | None = None, time_scale: float = 1.0, reconnect_max_s: float = 1.0,
-                 timeout_s: float = 0.5, budgets: str = "") -> Path:
+                 timeout_s: float = 0.5, retries: int = 1, budgets: str = "") -> Path:
     endpoint = f'opcua_endpoint = "{opcua_endpoint}"\n' if opcua_endpoint else ""
     path.write_text(
         f'io = "{io}"\n[plant]\nport = {port}\n{endpoint}reconnect_min_s = 0.2\nreconnect_max_s = {reconnect_max_s}\n'
-        f"timeout_s = {timeout_s}\nretries = 1\n"
+        f"timeout_s = {timeout_s}\nretries = {retries}\n"
         f"[cycle]\nlockstep = {'true' if lockstep else 'false'}\ntime_scale = {time_scale}\n{budgets}\n"
         f'[historian]\npath = "{tmp / "historian.sqlite"}"\n'
         f'[state]\npath = "{tmp / "state.json"}"\n'

@@ -336,6 +336,13 @@ def assemble(cost_terms: list[tuple[Array, Array]], constraints: list[tuple[Arra
     return QpData(P, q, G, h, lb, ub, n_moves, list(slack_names))
 
 
+# OSQP's default tolerances (1e-3) are coarse for costs of order 1e-2: its plans then differ from the
+# interior-point solution by ~5e-4 in speed. Tightened, with polishing, it agrees to ~1e-6.
+_SOLVER_OPTIONS: dict[str, dict] = {
+    "osqp": {"eps_abs": 1e-8, "eps_rel": 1e-8, "polish": True, "max_iter": 20000},
+}
+
+
 def solve_qp(data: QpData, solver: str, tolerance: float) -> QpResult:
     """Solve through qpsolvers; any status but solved, or a solution that fails the check, is a failure."""
     # Box bounds become rows here, and the matrices go in sparse: qpsolvers' own box conversion and
@@ -349,7 +356,7 @@ def solve_qp(data: QpData, solver: str, tolerance: float) -> QpResult:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a failed status is reported through QpResult, not a warning
-            sol = qpsolvers.solve_problem(problem, solver=solver)
+            sol = qpsolvers.solve_problem(problem, solver=solver, **_SOLVER_OPTIONS.get(solver, {}))
     except Exception as exc:  # noqa: BLE001 - any backend error is a failed solve, handled by the ladder
         return QpResult(False, f"exception: {type(exc).__name__}", None, math.nan, -1,
                         (time.perf_counter() - t0) * 1e3)

@@ -40,7 +40,7 @@ class PlantLinkConfig(Frozen):
         None, pattern=r"^opc\.tcp://", description="OPC UA endpoint of the plant; None: the tag table's"
     )
     timeout_s: float = Field(
-        0.5, gt=0.0, le=5.0, description="per request; pymodbus' default (3 s x 4 tries) outlasts a cycle [s]"
+        0.25, gt=0.0, le=5.0, description="per request; pymodbus' default (3 s x 4 tries) outlasts a cycle [s]"
     )
     retries: int = Field(1, ge=0, le=3, description="retries per request after a timeout")
     reconnect_min_s: float = Field(0.5, gt=0.0, le=60.0, description="first reconnect delay [s]")
@@ -145,7 +145,10 @@ class DispatchConfig(Frozen):
     """The operators' OPC UA server (``controller.service.dispatch``), run inside this service."""
 
     enabled: bool = False
-    endpoint: str = Field("opc.tcp://127.0.0.1:4841/oilpipe/dispatch", pattern=r"^opc\.tcp://")
+    config: Path | None = Field(None, description="the dispatch server's TOML; None: config/dispatch.toml")
+    endpoint: str | None = Field(
+        None, pattern=r"^opc\.tcp://", description="override of the dispatch config's endpoint"
+    )
 
 
 class ServiceConfig(Frozen):
@@ -157,6 +160,16 @@ class ServiceConfig(Frozen):
     state: StateConfig = StateConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     dispatch: DispatchConfig = DispatchConfig()
+
+    @model_validator(mode="after")
+    def _link_fits_the_cycle(self) -> ServiceConfig:
+        worst = 2 * self.plant.timeout_s * (self.plant.retries + 1) + self.cycle.compute_budget_s
+        if not self.cycle.lockstep and worst >= self.cycle.period_s:
+            raise ValueError(
+                f"a read and a write that time out (2 x plant.timeout_s x (plant.retries + 1)) plus "
+                f"cycle.compute_budget_s = {worst:g} s must fit in the wall period {self.cycle.period_s:g} s"
+            )
+        return self
 
 
 def _set_dotted(data: dict[str, Any], key: str, value: Any) -> None:

@@ -66,10 +66,17 @@ def station_tag(station: str, role: str) -> str:
     return f"{station.lower()}_{role}"
 
 STAGES = ("read", "compute", "write", "publish", "record")
+OVERRUN_FRACTION = 0.1
+"""A cycle that starts more than this share of the period after its deadline is an overrun."""
 
 
 class DeadlineTicker:
-    """Absolute deadlines on the monotonic clock: cycle k starts at ``t0 + k * period``."""
+    """Absolute deadlines on the monotonic clock: cycle k starts at ``t0 + k * period``.
+
+    A start later than ``OVERRUN_FRACTION`` of the period is an overrun (the
+    previous cycle, or the machine, held it up); a start more than a whole
+    period late skips the missed deadlines.
+    """
 
     def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic):
         self.period_s = period_s
@@ -89,7 +96,7 @@ class DeadlineTicker:
             await asyncio.sleep(deadline - now)
             now = self.clock()
         lag = now - deadline
-        overrun = lag >= self.period_s * 0.5
+        overrun = lag > self.period_s * OVERRUN_FRACTION
         if overrun:
             self.overruns += 1
         missed = int(lag // self.period_s)
@@ -271,6 +278,20 @@ class ControlCycle:
             if tr.target == Mode.FALLBACK and tr.source != Mode.FALLBACK:
                 self.metrics.fallback_entries += 1
 
+    def _fall_back(self, reason: str, t_s: float, events: list[Event]) -> None:
+        """Fall back to 'hold' for a reason only the service sees (link, local mode).
+
+        Goes through the core's own fallback so that the transition is
+        published in order with the core's and its healthy-cycle count restarts.
+        (``ControlCore._fall_back`` is private; see the wish list in
+        docs/controller-service.md.) When the link is down the core's
+        transitions are not collected by a step, so they are taken here.
+        """
+        self.core._fall_back("hold", reason, t_s)
+        if not self.tagio.available:
+            pending, self.core._pending = list(self.core._pending), []
+            self._transition_events(pending, events)
+
     def core_time(self, plant_time_s: float | None, scheduled_s: float) -> float:
         """The core's time: the plant's in lockstep (kept increasing across a plant restart), else the tick's."""
         if self.cfg.cycle.lockstep and plant_time_s is None:
@@ -347,10 +368,8 @@ class ControlCycle:
         if link_up != self._link_was_up:
             if not link_up and self._link_was_up is not None:
                 self._alarm("plant_link", True, f"plant link lost: {self.tagio.last_error}", t_s, events)
-                tr = self.core.modes.fall_back("hold", "plant link lost", t_s) if self._busy is None or \
-                    self._busy.done() else None
-                if tr:
-                    self._transition_events([tr], events)
+                if self._busy is None or self._busy.done():
+                    self._fall_back("plant link lost", t_s, events)
                 self._coils_written = None
             elif link_up:
                 self._alarm("plant_link", False, "plant link restored", t_s, events)
@@ -367,9 +386,7 @@ class ControlCycle:
                 self._alarm(f"{name}_cutback", view.cutback[k], f"{name} discharge-pressure cut-back active",
                             t_s, events)
             if newly_local:
-                tr = self.core.modes.fall_back("hold", "stations in local mode", t_s)
-                if tr:
-                    self._transition_events([tr], events)
+                self._fall_back("stations in local mode", t_s, events)
             if self._resync or any(view.local):
                 self.resync_from_plant(view, t_s, events)
                 self._resync = False
@@ -419,11 +436,8 @@ class ControlCycle:
         c3 = time.perf_counter()
         if result is not None:
             self.handle.publish(result, overrun)
-            if self.dispatch is not None and hasattr(self.dispatch, "publish"):
-                try:
-                    await asyncio.wait_for(self.dispatch.publish(result), timeout=cfg.cycle.publish_budget_s * 5)
-                except Exception:  # the operators' server must never stop the control cycle
-                    log.exception("dispatch publish failed")
+        if self.dispatch is not None:
+            await self._publish_dispatch(result, link_up)
         stages["publish"] = time.perf_counter() - c3
 
         # 6. record
@@ -460,6 +474,17 @@ class ControlCycle:
         m.observe(total, stages["compute"], start_lag_s)
         m.last_cycle_end = time.monotonic()
         return CycleOutcome(self.cycle, t_s, healthy, link_up, wrote, result, stages, start_lag_s, overrun)
+
+    async def _publish_dispatch(self, result: CycleResult | None, link_up: bool) -> None:
+        """The operators' server gets every cycle (the last result when this one has none)."""
+        try:
+            if hasattr(self.dispatch, "set_plant_link"):
+                self.dispatch.set_plant_link(link_up)
+            latest = result if result is not None else self.handle.latest
+            if latest is not None:
+                await asyncio.wait_for(self.dispatch.publish(latest), timeout=self.cfg.cycle.publish_budget_s * 5)
+        except Exception:  # the operators' server must never stop the control cycle
+            log.exception("dispatch publish failed")
 
     def _validation_alarms(self, result: CycleResult, t_s: float, events: list[Event]) -> None:
         for tag, why in result.bad.items():

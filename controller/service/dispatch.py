@@ -64,6 +64,8 @@ __all__ = ["DispatchServer"]
 log = logging.getLogger(__name__)
 
 GOOD = ua.StatusCode(ua.StatusCodes.Good)
+INITIAL = ua.StatusCode(ua.StatusCodes.UncertainInitialValue)
+"""Before the first cycle: nothing measured yet (and no fake zero flow in the history)."""
 STALE = ua.StatusCode(ua.StatusCodes.UncertainLastUsableValue)
 """A bad measurement or a missing estimate: the last value stays, marked Uncertain (a Bad status would null it)."""
 
@@ -73,6 +75,10 @@ _OPERATION = {
     Mode.MANUAL: "manual",
     Mode.STOPPED: "off",
 }
+
+
+_INITIAL_VALUE = {ua.VariantType.Double: 0.0, ua.VariantType.Boolean: False, ua.VariantType.String: "",
+                  ua.VariantType.UInt64: 0}
 
 
 async def _refuse_direct_call(parent: ua.NodeId, *args: Any) -> ua.StatusCode:
@@ -204,6 +210,11 @@ class DispatchServer:
                                  ServerTimestamp=now))
 
     async def _publish_static(self) -> None:
+        assert self.space is not None
+        for spec in self.space.specs.values():
+            if not spec.path.startswith("Alarms/"):
+                await self._write(spec.path, spec.initial if spec.initial is not None else
+                                  _INITIAL_VALUE.get(spec.vtype, 0.0), INITIAL)
         core = self.handle.core
         tuning = core.pid.tuning
         await self._write("Tuning/OperatingController", core.operating_name)

@@ -32,7 +32,7 @@ from asyncua import ua
 from asyncua.common.utils import ServiceError
 from asyncua.crypto.permission_rules import USER_TYPES, PermissionRuleset, User, UserRole
 from asyncua.server.internal_server import InternalServer
-from asyncua.server.internal_session import InternalSession
+from asyncua.server.internal_session import InternalSession, SessionState
 from asyncua.server.user_managers import UserManager
 
 from controller.service.dispatch_users import Role, UserStore
@@ -163,7 +163,7 @@ class DispatchSession(InternalSession):
         return self.user
 
     def activate_session(self, params: ua.ActivateSessionParameters, peer_certificate: bytes | None):
-        if peer_certificate is None:
+        if not peer_certificate:  # None (or b"") on an unsecured channel
             if not self.allow_none:
                 log.warning("session on an unsecured channel refused (%s)", self.name)
                 raise ServiceError(ua.StatusCodes.BadSecurityModeRejected)
@@ -262,9 +262,20 @@ class DispatchInternalServer(InternalServer):
         super().__init__(user_manager=user_manager)
         self.allow_remote_admin = False
         self.gate, self.trust, self.allow_none = gate, trust, allow_none
+        self._by_connection: dict[Any, InternalSession] = {}
 
-    def create_session(self, name: str, user: User | None = None, external: bool = False):
+    def create_session(self, name: Any, user: User | None = None, external: bool = False):
+        # asyncua runs every request of a connection in the connection's *latest* session, whatever
+        # session the request names: a second session on one connection would act with the
+        # first one's requests under its own user. One session per connection, then.
+        if external:
+            self._by_connection = {k: s for k, s in self._by_connection.items() if s.state != SessionState.Closed}
+            if name in self._by_connection:
+                log.warning("second session on one connection refused (%s)", name)
+                raise ServiceError(ua.StatusCodes.BadTooManySessions)
         user = user if user is not None else User(role=UserRole.Anonymous)
         session = DispatchSession(self, self.aspace, self.subscription_service, name, user=user, external=external)
         session.gate, session.trust, session.allow_none = self.gate, self.trust, self.allow_none
+        if external:
+            self._by_connection[name] = session
         return session

@@ -34,11 +34,10 @@ _CLASS = {
 }
 
 
-def _set(ev, name: str, value, vtype) -> None:
-    if name in ev.data_types:
-        setattr(ev, name, value)
-    else:
-        ev.add_property(name, value, vtype)
+def _set(ev, name: str, value, vtype: ua.VariantType) -> None:
+    # add_property also fixes the generated classes' NodeId "types" (UtcTime, Duration), which
+    # a Variant cannot take.
+    ev.add_property(name, value, vtype)
 
 
 class AlarmEvents:

@@ -151,7 +151,10 @@ class ClientTrust:
 
     def check_channel_certificate(self, der: bytes) -> None:
         """The secure channel's certificate at ActivateSession (a client may leave it out of CreateSession)."""
-        cert = x509.load_der_x509_certificate(der)
+        try:
+            cert = x509.load_der_x509_certificate(der)
+        except ValueError as exc:
+            raise ServiceError(ua.StatusCodes.BadCertificateInvalid) from exc
         now = dt.datetime.now(dt.UTC)
         if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
             self._reject(cert, "time")

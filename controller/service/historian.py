@@ -279,11 +279,11 @@ def replay_study_record(
 
     Analysis only (tests, benchmarks): the control path never imports the plant.
     """
+    from controller.service.cycle import station_tag
     from oilpipe.study import RunRecord
     from oilpipe.tagcodec import float32_to_registers, registers_to_float32
     from oilpipe.tags import load_tag_table
     from plant_sim.plc import load_plc_config
-    from controller.service.cycle import station_tag
     from plant_sim.process import PlantCore
 
     def f32(x: float) -> float:

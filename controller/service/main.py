@@ -47,7 +47,7 @@ from controller.service.persist import capture_state, load_state, restore_operat
 from controller.service.tagio import TagInterface
 from controller.service.telemetry import ServiceMetrics, TelemetryServer, configure_logging
 from controller.settings import load_controller_settings
-from oilpipe.config import ConfigError, load_plant_config
+from oilpipe.config import ConfigError, PlantConfig, load_plant_config
 from oilpipe.scenarios import load_scenario
 from oilpipe.tagcodec import TagCodec
 from oilpipe.tags import load_tag_table
@@ -57,13 +57,14 @@ __all__ = ["ControllerService", "load_dispatch", "add_arguments", "run", "main"]
 log = logging.getLogger("controller.service")
 
 
-def load_dispatch(handle: ControllerHandle, config: ServiceConfig) -> Any | None:
+def load_dispatch(handle: ControllerHandle, plant: PlantConfig, config: ServiceConfig) -> Any | None:
     """The operators' OPC UA server on ``handle``, when ``controller.service.dispatch`` exists and is enabled.
 
-    The module offers ``create_dispatch_server(handle, endpoint)`` or a
-    class ``DispatchServer(handle, endpoint=...)``; the object has
-    ``async start()``, ``async stop()`` and, optionally,
-    ``async publish(result)`` (else it subscribes with ``handle.add_listener``).
+    Built as ``DispatchServer(handle, plant, dispatch_config)`` with the
+    dispatch server's own config (``dispatch.config``, its endpoint replaced
+    by ``dispatch.endpoint`` when given). The object has ``async start()``,
+    ``async publish(result)``, ``async stop()`` and optionally
+    ``set_plant_link(ok)``.
     """
     if not config.dispatch.enabled:
         return None
@@ -71,10 +72,12 @@ def load_dispatch(handle: ControllerHandle, config: ServiceConfig) -> Any | None
         log.warning("dispatch enabled in the config, but controller.service.dispatch is not installed")
         return None
     module = importlib.import_module("controller.service.dispatch")
-    factory = getattr(module, "create_dispatch_server", None) or getattr(module, "DispatchServer", None)
-    if factory is None:
-        raise ConfigError("controller.service.dispatch offers neither create_dispatch_server nor DispatchServer")
-    return factory(handle, endpoint=config.dispatch.endpoint)
+    from controller.service.dispatch_config import load_dispatch_config
+
+    dcfg = load_dispatch_config(config.dispatch.config)
+    if config.dispatch.endpoint is not None:
+        dcfg = dcfg.model_validate(dcfg.model_dump() | {"endpoint": config.dispatch.endpoint})
+    return module.DispatchServer(handle, plant, dcfg)
 
 
 class ControllerService:
@@ -218,12 +221,12 @@ class ControllerService:
             self.cycle.add_event(e)
 
     async def start_dispatch(self) -> None:
-        self.dispatch = load_dispatch(self.handle, self.config)
+        self.dispatch = load_dispatch(self.handle, self.plant_config, self.config)
         if self.dispatch is not None:
             await self.dispatch.start()
             if self.cycle is not None:
                 self.cycle.dispatch = self.dispatch
-            log.info("dispatch server started on %s", self.config.dispatch.endpoint)
+            log.info("dispatch server started")
 
     def _finished(self) -> bool:
         cfg = self.config

@@ -1,0 +1,161 @@
+"""Alarms as OPC UA events, acknowledgement, stale values, subscriptions and HistoryRead, over real clients."""
+
+from __future__ import annotations
+
+import asyncio
+from datetime import UTC, datetime, timedelta
+
+import pytest
+from asyncua import ua
+from asyncua.ua.uaerrors import UaStatusCodeError
+from test_dispatch_harness import Rig, connect, pipeline_node
+
+from controller.modes import Mode
+from oilpipe.scenarios import SensorFaultEvent
+
+ACK = ua.NodeId(ua.ObjectIds.AcknowledgeableConditionType_Acknowledge)
+
+
+class Events:
+    def __init__(self):
+        self.events = []
+
+    def event_notification(self, event):
+        self.events.append(event)
+
+    def named(self, name: str):
+        return [e for e in self.events if getattr(e, "ConditionName", None) == name]
+
+
+class Changes:
+    def __init__(self):
+        self.values = []
+
+    def datachange_notification(self, node, val, data):
+        self.values.append((val, data.monitored_item.Value.StatusCode))
+
+
+async def settle(rig: Rig, cycles: int = 1) -> None:
+    await rig.step(cycles)
+    await asyncio.sleep(0.3)  # one publishing interval of the clients' subscriptions, and some
+
+
+def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
+    async def main():
+        # dp margin 10 bar: NPS1 at 27 bar differential is 'near' its 35 bar limit at the operating point.
+        rig = Rig(tmp_path, alarms={"dp_margin_bar": 10.0, "sensor_bad_delay_cycles": 2})
+        t_start = datetime.now(UTC)
+        await rig.server.start()
+        op = await connect(rig, "otto")
+        viewer = await connect(rig, "vera")
+        try:
+            events = Events()
+            sub = await op.create_subscription(50, events)
+            await sub.subscribe_events(op.nodes.server, [ua.ObjectIds.ExclusiveLimitAlarmType,
+                                                         ua.ObjectIds.OffNormalAlarmType])
+            changes = Changes()
+            vsub = await viewer.create_subscription(50, changes)
+            await vsub.subscribe_data_change(await pipeline_node(viewer, "Flow"))
+
+            # A limit approached: an event with severity, active and unacknowledged.
+            await settle(rig, 5)
+            dp = events.named("NPS1DifferentialHigh")
+            assert len(dp) == 1
+            e = dp[0]
+            assert e.Severity == 600
+            assert getattr(e, "ActiveState/Id") is True and getattr(e, "AckedState/Id") is False
+            assert e.Retain is True and "near the limit 35 bar" in e.Message.Text
+            assert e.HighHighLimit == pytest.approx(35.0) and e.HighLimit == pytest.approx(25.0)
+            assert e.EventType == ua.NodeId(ua.ObjectIds.ExclusiveLimitAlarmType)
+            assert e.SourceNode == (await pipeline_node(op, "Stations/NPS1/DischargePressure")).nodeid
+            cond = op.get_node(e.NodeId)
+            assert cond.nodeid == (await pipeline_node(op, "Alarms/NPS1DifferentialHigh")).nodeid
+            assert await (await pipeline_node(op, "Alarms/NPS1DifferentialHigh/Active")).read_value() is True
+            assert not events.named("FallbackActive")
+
+            # A fault injected: the flow meter drops out -> stale Flow, Fallback (hold), SensorBad.
+            flow_node = await pipeline_node(viewer, "Flow")
+            last_good = (await flow_node.read_data_value(raise_on_bad_status=False)).Value.Value
+            rig.sensors.add_fault(SensorFaultEvent(t_s=rig.t, tag="flow_m3_s", fault="dropout"))
+            await settle(rig, 3)
+            assert rig.core.modes.mode == Mode.FALLBACK
+            dv = await flow_node.read_data_value(raise_on_bad_status=False)
+            assert dv.StatusCode.value == ua.StatusCodes.UncertainLastUsableValue
+            assert dv.Value.Value == pytest.approx(last_good)  # the last value is kept, not nulled
+            assert await (await pipeline_node(viewer, "FallbackReason")).read_value() == "flow measurement bad"
+            fb = events.named("FallbackActive")
+            assert len(fb) == 1 and fb[0].Severity == 800 and "hold" in fb[0].Message.Text
+            bad = events.named("SensorBad")
+            assert len(bad) == 1 and "flow_m3_s (missing)" in bad[0].Message.Text
+            assert bad[0].ConditionClassId == ua.NodeId(ua.ObjectIds.SystemConditionClassType)
+            # The diagnostics of the PID are absent: Uncertain, never Bad.
+            est = await (await pipeline_node(viewer, "FlowEstimate")).read_data_value(raise_on_bad_status=False)
+            assert est.StatusCode.value == ua.StatusCodes.UncertainLastUsableValue
+
+            # Acknowledge: a viewer may not; an operator with the last EventId may, once.
+            vcond = viewer.get_node(fb[0].NodeId)
+            with pytest.raises(UaStatusCodeError) as exc:
+                await vcond.call_method(ACK, ua.Variant(fb[0].EventId, ua.VariantType.ByteString),
+                                        ua.LocalizedText("seen"))
+            assert exc.value.code == ua.StatusCodes.BadUserAccessDenied
+            with pytest.raises(UaStatusCodeError) as exc:
+                await op.get_node(fb[0].NodeId).call_method(
+                    ACK, ua.Variant(b"not an event id", ua.VariantType.ByteString), ua.LocalizedText("x"))
+            assert exc.value.code == ua.StatusCodes.BadEventIdUnknown
+            await op.get_node(fb[0].NodeId).call_method(
+                ACK, ua.Variant(fb[0].EventId, ua.VariantType.ByteString), ua.LocalizedText("seen, on it"))
+            await asyncio.sleep(0.3)
+            acked = events.named("FallbackActive")[-1]
+            assert getattr(acked, "AckedState/Id") is True and getattr(acked, "ActiveState/Id") is True
+            assert acked.ClientUserId == "otto" and acked.Comment.Text == "seen, on it"
+            with pytest.raises(UaStatusCodeError) as exc:
+                await op.get_node(fb[0].NodeId).call_method(
+                    ACK, ua.Variant(acked.EventId, ua.VariantType.ByteString), ua.LocalizedText("again"))
+            assert exc.value.code == ua.StatusCodes.BadConditionBranchAlreadyAcked
+
+            # The fault clears: the PID takes over again, then Auto; SensorBad and Fallback clear,
+            # stay retained until acknowledged; AcknowledgeAll acknowledges the rest.
+            rig.sensors.clear_faults()
+            await rig.run_until(lambda r: r.mode == Mode.AUTO, max_cycles=100)
+            await settle(rig, 2)
+            cleared = events.named("SensorBad")[-1]
+            assert getattr(cleared, "ActiveState/Id") is False and cleared.Retain is True
+            assert events.named("FallbackActive")[-1].Retain is False  # cleared and acknowledged
+            flow_dv = await flow_node.read_data_value(raise_on_bad_status=False)
+            assert flow_dv.StatusCode.is_good()
+            pipeline = await pipeline_node(op, "")
+            n = await pipeline.call_method(await pipeline_node(op, "AcknowledgeAll"))
+            assert n == 2  # SensorBad and NPS1DifferentialHigh
+            await asyncio.sleep(0.3)
+            assert getattr(events.named("SensorBad")[-1], "AckedState/Id") is True
+            assert events.named("SensorBad")[-1].Retain is False
+            assert any(r.user == "otto" and r.action == "acknowledge FallbackActive" and r.accepted
+                       for r in rig.server.audit)
+
+            # Subscribers got a notification for the Flow values written each cycle.
+            assert len(changes.values) >= 5
+            assert any(sc.value == ua.StatusCodes.UncertainLastUsableValue for _, sc in changes.values)
+
+            # History: the last hour of flow (wall clock), as published.
+            await rig.step(20)
+            await asyncio.sleep(0.2)
+            end = datetime.now(UTC) + timedelta(seconds=1)
+            hist = await flow_node.read_raw_history(end - timedelta(hours=1), end)
+            assert len(hist) >= 20
+            assert all(t_start - timedelta(seconds=1) <= dv.SourceTimestamp <= end for dv in hist)
+            assert hist[-1].Value.Value == pytest.approx(rig.results[-1].pv.flow_m3_s)
+            published = {round(r.pv.flow_m3_s, 12) for r in rig.results}
+            assert [dv.Value.Value for dv in hist if round(dv.Value.Value, 12) not in published] == [0.0]
+            assert hist[0].StatusCode.value == ua.StatusCodes.UncertainInitialValue  # before the first cycle
+            state_hist = await (await pipeline_node(viewer, "ControlState")).read_raw_history(
+                end - timedelta(hours=1), end)
+            assert [dv.Value.Value for dv in state_hist][-3:] == ["Auto", "Fallback", "Auto"]
+            # History is readable, never writable.
+            await sub.delete()
+            await vsub.delete()
+        finally:
+            await op.disconnect()
+            await viewer.disconnect()
+            await rig.stop()
+
+    asyncio.run(main())

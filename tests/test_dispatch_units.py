@@ -1,0 +1,129 @@
+"""Pieces of the dispatch server without a network: users file and tool, alarm state, config."""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import io
+import os
+import time
+
+import pytest
+
+from controller.service.dispatch_alarms import AlarmBook, AlarmDef, Verdict, _high
+from controller.service.dispatch_config import DispatchConfig, load_dispatch_config
+from controller.service.dispatch_space import unece_unit_id
+from controller.service.dispatch_users import (
+    UserRecord,
+    UserStore,
+    hash_password,
+    main,
+    read_users,
+    verify_password,
+    write_users,
+)
+from oilpipe.config import ConfigError, default_config_dir
+
+
+def test_password_hashes_verify_and_never_store_the_password():
+    h = hash_password("correct horse battery")
+    assert h.startswith("scrypt$16384$8$1$") and "correct" not in h
+    assert verify_password("correct horse battery", h)
+    assert not verify_password("correct horse batterx", h)
+    assert hash_password("same", salt=b"s" * 16) == hash_password("same", salt=b"s" * 16)
+    assert hash_password("same") != hash_password("same")  # a fresh salt each time
+    # pbkdf2-sha256 hashes (as other tools write them) verify too.
+    salt = b"0123456789abcdef"
+    dk = hashlib.pbkdf2_hmac("sha256", b"pw-for-pbkdf2", salt, 1000)
+    enc = f"pbkdf2_sha256$1000${base64.b64encode(salt).decode()}${base64.b64encode(dk).decode()}"
+    assert verify_password("pw-for-pbkdf2", enc) and not verify_password("other", enc)
+    assert not verify_password("x", "plain-text") and not verify_password("x", "scrypt$bad")
+
+
+def test_users_file_refuses_plain_text_and_unknown_roles(tmp_path):
+    p = tmp_path / "users.toml"
+    p.write_text('[[users]]\nname = "a"\nrole = "operator"\npassword = "hunter2"\n')
+    with pytest.raises(ValueError, match="never plain text"):
+        read_users(p)
+    p.write_text(f'[[users]]\nname = "a"\nrole = "admin"\npassword = "{hash_password("x")}"\n')
+    with pytest.raises(ValueError, match="roles are"):
+        read_users(p)
+    assert read_users(tmp_path / "missing.toml") == {}
+
+
+def test_dispatch_user_tool_adds_lists_and_removes(tmp_path, monkeypatch, capsys):
+    path = tmp_path / "pki" / "users.toml"
+    monkeypatch.setattr("sys.stdin", io.StringIO("a-long-password\n"))
+    assert main(["--file", str(path), "add", "alice", "--role", "operator", "--password-stdin"]) == 0
+    assert os.stat(path).st_mode & 0o777 == 0o600
+    users = read_users(path)
+    assert users["alice"].role == "operator" and verify_password("a-long-password", users["alice"].password_hash)
+    monkeypatch.setattr("sys.stdin", io.StringIO("short\n"))
+    with pytest.raises(SystemExit, match="at least 10"):
+        main(["--file", str(path), "add", "bob", "--role", "viewer", "--password-stdin"])
+    assert main(["--file", str(path), "list"]) == 0
+    assert "alice" in capsys.readouterr().out
+    assert main(["--file", str(path), "remove", "alice"]) == 0
+    assert read_users(path) == {}
+    assert main(["--file", str(path), "remove", "alice"]) == 1
+
+
+def test_user_store_reloads_and_locks_out(tmp_path):
+    path = tmp_path / "users.toml"
+    store = UserStore(path, max_failures=2, lockout_s=0.5)
+    assert store.authenticate("otto", "operator-password") is None  # no file: nobody
+    write_users(path, {"otto": UserRecord("otto", "operator", hash_password("operator-password"))})
+    os.utime(path, (time.time() + 5, time.time() + 5))  # a new mtime even within the clock's resolution
+    assert store.authenticate("otto", "operator-password").role == "operator"
+    assert store.authenticate("otto", "nope") is None
+    assert store.authenticate("otto", "nope") is None  # second failure: locked out
+    assert store.authenticate("otto", "operator-password") is None
+    time.sleep(0.6)
+    assert store.authenticate("otto", "operator-password") is not None
+
+
+def test_alarm_book_states_and_acknowledge():
+    book = AlarmBook(["A"])
+    assert book.update({"A": Verdict(True, 600, "near", "High")}, 1.0) == ["A"]
+    s = book.states["A"]
+    assert s.active and not s.acked and s.retain
+    assert book.update({"A": Verdict(True, 600, "near, fresher", "High")}, 2.0) == []  # same state, no event
+    assert book.update({"A": Verdict(True, 900, "above", "HighHigh")}, 3.0) == ["A"]  # escalation
+    s.event_id = b"e1"
+    assert book.acknowledge("A", b"other", "otto") == "event_id"
+    assert book.acknowledge("A", b"e1", "otto", "on it") == "ok"
+    assert book.acknowledge("A", b"e1", "otto") == "already"
+    assert book.update({"A": None}, 4.0) == []  # not judged this cycle: the state stays
+    assert book.update({"A": Verdict(False)}, 5.0) == ["A"]
+    assert not s.active and s.acked and not s.retain
+    assert book.update({"A": Verdict(True, 600, "near", "High")}, 6.0) == ["A"]
+    assert not book.states["A"].acked  # a new activation needs a new acknowledgement
+    assert book.acknowledge("B", None, "otto") == "unknown"
+
+
+def test_limit_alarm_levels_with_hysteresis():
+    d = AlarmDef("X", "p", "limit", "process", "", {"HighLimit": 38.0, "HighHighLimit": 40.0})
+    assert not _high(37.9, d, "", "p", "bar").active
+    assert _high(38.0, d, "", "p", "bar").level == "High"
+    assert _high(40.1, d, "High", "p", "bar").level == "HighHigh"
+    assert _high(39.9, d, "HighHigh", "p", "bar").level == "HighHigh"  # within 0.2 bar of the limit
+    assert _high(39.7, d, "HighHigh", "p", "bar").level == "High"
+    assert _high(37.9, d, "High", "p", "bar").active  # hysteresis below the High limit
+    assert not _high(37.7, d, "High", "p", "bar").active
+
+
+def test_dispatch_toml_restates_the_defaults_and_refuses_misspelt_keys(tmp_path):
+    assert load_dispatch_config(default_config_dir() / "dispatch.toml") == DispatchConfig()
+    assert DispatchConfig().security.allow_none_endpoint is False
+    assert DispatchConfig().security.anonymous_viewer is False
+    bad = tmp_path / "dispatch.toml"
+    bad.write_text("[security]\nallow_none_endpont = true\n")
+    with pytest.raises(ConfigError, match="allow_none_endpont"):
+        load_dispatch_config(bad)
+
+
+def test_unece_unit_ids():
+    # OPC UA Part 8, EUInformation.UnitId: the ASCII bytes of the UNECE common code, big-endian.
+    assert unece_unit_id("MQS") == 5067091
+    assert unece_unit_id("BAR") == 4342098
+    assert unece_unit_id("C26") == 4403766

@@ -1,0 +1,125 @@
+"""Service configuration, command line, the deadline tick and the metrics page (no plant needed)."""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import time
+
+import pytest
+
+from controller.modes import Mode
+from controller.service.config import ServiceConfig, load_service_config
+from controller.service.cycle import DeadlineTicker
+from controller.service.telemetry import ServiceMetrics
+from oilpipe.cli import build_parser
+from oilpipe.config import ConfigError, default_config_dir
+
+ROOT = default_config_dir().parent
+
+
+def test_shipped_service_toml_is_the_defaults():
+    cfg = load_service_config(default_config_dir() / "service.toml")
+    assert cfg == ServiceConfig()
+    assert cfg.plant.timeout_s * (cfg.plant.retries + 1) < cfg.cycle.cycle_s / 2  # far from pymodbus' 12 s
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("[plant]\ntimeout = 0.5\n", "plant.timeout"),  # misspelt key
+        ("[plant]\ntimeout_s = 10.0\n", "plant.timeout_s = 10.0"),
+        ("[plant]\nreconnect_min_s = 20.0\nreconnect_max_s = 5.0\n", "reconnect_min_s (20.0) must not exceed"),
+        ('io = "profibus"\n', "io = 'profibus'"),
+        ("[cycle]\ncompute_budget_s = 2.5\n", "must be shorter than the wall period"),
+        ("[cycle]\ncycle_s = 0.0\n", "cycle.cycle_s = 0.0"),
+        ("[plant]\ntimeout_s = 2.0\n", "must fit in the wall period 2 s"),
+    ],
+)
+def test_bad_config_names_the_field(tmp_path, text, expected):
+    path = tmp_path / "service.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_service_config(path)
+    assert expected in str(err.value)
+    assert str(path) in str(err.value)
+
+
+def test_timeout_error_states_the_allowed_range(tmp_path):
+    path = tmp_path / "service.toml"
+    path.write_text("[plant]\ntimeout_s = 10.0\n")
+    with pytest.raises(ConfigError, match=r"plant\.timeout_s = 10\.0: .*\(allowed: le 5\.0\)"):
+        load_service_config(path)
+
+
+def test_overrides_are_validated_like_the_file():
+    cfg = load_service_config(None, {"cycle.lockstep": True, "plant.port": 1502, "io": "opcua"})
+    assert (cfg.cycle.lockstep, cfg.plant.port, cfg.io) == (True, 1502, "opcua")
+    with pytest.raises(ConfigError, match="plant.port"):
+        load_service_config(None, {"plant.port": 70000})
+    with pytest.raises(ValueError, match="frozen"):
+        cfg.plant.port = 1
+    assert ServiceConfig(cycle={"lockstep": True, "compute_budget_s": 5.0}).cycle.compute_budget_s == 5.0
+
+
+def test_controller_command_is_registered_and_rejects_a_bad_config(tmp_path):
+    parser = build_parser()
+    args = parser.parse_args(["controller", "--config", "x.toml", "--lockstep", "--io", "opcua"])
+    assert args.command == "controller" and args.lockstep is True and args.io == "opcua"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[historian]\nsynchronous = \"sometimes\"\n")
+    out = subprocess.run([sys.executable, "-m", "oilpipe.cli", "controller", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2
+    assert "historian.synchronous" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "controller.service.main", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert out.returncode == 2 and "historian.synchronous" in out.stderr
+
+
+def test_deadline_ticker_does_not_drift_and_skips_missed_ticks():
+    period = 0.05
+
+    async def run():
+        ticker = DeadlineTicker(period)
+        starts, overruns = [], []
+        for k in range(25):
+            _, over = await ticker.wait()
+            starts.append(time.monotonic())
+            overruns.append(over)
+            time.sleep(0.01)  # work inside the cycle: must not shift the grid
+            if k == 10:
+                time.sleep(0.16)  # one long cycle: the next start is late, then back on the grid
+        return ticker, starts, overruns
+
+    ticker, starts, overruns = asyncio.run(run())
+    t0 = ticker.t0
+    # Every start lies just after a grid point t0 + j * period (j increases), never before it.
+    offsets = [(s - t0) / period for s in starts]
+    grid = [round(o - 0.25) for o in offsets]
+    late = [(o - g) * period for o, g in zip(offsets, grid, strict=True)]
+    assert sorted(late)[-3] < 0.005, late  # start jitter: only the cycle after the long one is late
+    assert overruns[11] and overruns.count(True) <= 2
+    assert ticker.skipped >= 2  # the missed ticks were skipped, not burst through
+    assert grid[-1] - grid[0] == 24 + ticker.skipped  # 25 starts over the grid with the skipped ticks
+    assert starts[-1] - t0 == pytest.approx(grid[-1] * period, abs=0.005)  # no accumulated drift
+
+
+def test_metrics_page_has_the_figures():
+    m = ServiceMetrics()
+    m.cycles, m.overruns, m.fallback_entries, m.mode, m.link_up = 12, 2, 1, str(Mode.FALLBACK), True
+    m.fallback_kind = "hold"
+    m.link_failures = {"timeout": 3}
+    for v in (0.010, 0.012, 0.011):
+        m.observe(v, v / 2, 0.001)
+    text = m.render()
+    assert "oilpipe_controller_cycles_total 12" in text
+    assert "oilpipe_controller_overruns_total 2" in text
+    assert "oilpipe_controller_fallback_total 1" in text
+    assert 'oilpipe_controller_mode{mode="Fallback"} 1' in text
+    assert 'oilpipe_controller_mode{mode="Auto"} 0' in text
+    assert 'oilpipe_controller_fallback_active{kind="hold"} 1' in text
+    assert 'oilpipe_controller_link_failures_total{category="timeout"} 3' in text
+    assert 'oilpipe_controller_cycle_duration_seconds{quantile="0.99"} 0.012' in text
+    assert "# TYPE oilpipe_controller_cycle_duration_seconds summary" in text

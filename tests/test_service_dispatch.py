@@ -1,0 +1,59 @@
+"""The dispatch hook: the service runs the operators' OPC UA server on its handle and feeds it every cycle."""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+
+import pytest
+from asyncua import Client, ua
+from test_service_support import ProcessSet, free_port, service_toml, wait_until, write_scenario
+
+from controller.service.dispatch_config import NAMESPACE_URI
+from controller.service.historian import read_cycles
+
+
+@pytest.fixture
+def procs(tmp_path):
+    ps = ProcessSet(tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.close()
+
+
+async def read_dispatch(endpoint: str) -> dict:
+    client = Client(endpoint, timeout=5)
+    async with client:
+        ns = await client.get_namespace_index(NAMESPACE_URI)
+        out = {}
+        for path in ("ControlState", "Flow", "Stations.NPS1.SpeedCommand"):
+            out[path] = await client.get_node(ua.NodeId(f"Pipeline.{path}", ns)).read_value()
+        return out
+
+
+def test_dispatch_server_runs_inside_the_service(procs, tmp_path):
+    sc = write_scenario(tmp_path / "long.toml", "long", 86400.0)
+    plant = procs.plant(sc)
+    pki = tmp_path / "pki"
+    endpoint = f"opc.tcp://127.0.0.1:{free_port()}/oilpipe/controller"
+    dispatch = tmp_path / "dispatch.toml"
+    dispatch.write_text(
+        f'endpoint = "{endpoint}"\n[security]\nallow_none_endpoint = true\nanonymous_viewer = true\n'
+        f'certificate = "{pki / "cert.der"}"\nprivate_key = "{pki / "key.pem"}"\ntrusted_dir = "{pki / "trusted"}"\n'
+        f'crl_dir = "{pki / "crl"}"\nrejected_dir = "{pki / "rejected"}"\nusers_file = "{pki / "users.toml"}"\n'
+        f'[history]\ndatabase = "{tmp_path / "dispatch_history.sqlite"}"\n'
+    )
+    cfg = service_toml(tmp_path / "service.toml", tmp_path, plant.modbus_port)
+    cfg.write_text(cfg.read_text() + f'\n[dispatch]\nenabled = true\nconfig = "{dispatch}"\n')
+    # Slow the lockstep cycle to about real time x 50 so the anonymous reader sees a live value.
+    ctl = procs.controller(cfg, "--controller", "pid")
+    db = tmp_path / "historian.sqlite"
+    wait_until(lambda: db.exists() and len(read_cycles(db)) >= 20, 60, 0.2, "20 cycles with the dispatch server")
+    values = asyncio.run(read_dispatch(endpoint))
+    assert values["ControlState"] == "Auto"
+    assert 0.5 < values["Flow"] < 0.6
+    assert 0.5 <= values["Stations.NPS1.SpeedCommand"] <= 1.1
+    assert ctl.alive
+    ctl.signal(signal.SIGTERM)
+    assert ctl.wait(20) == 0
