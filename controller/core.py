@@ -93,6 +93,7 @@ class ControlCore:
         self._bad_flow = 0
         self._bad_pressure = 0
         self._pending: list[Transition] = []
+        self._in_command: OperatingController | None = None
 
     # Operator side -----------------------------------------------------
     def command(self, command: str, t_s: float, user: str = "operator") -> Transition:
@@ -154,6 +155,10 @@ class ControlCore:
             flow_m3_s=pv.flow_m3_s if pv.flow_ok else None, suction_bar=pv.suction_bar,
         )
         self.applied = (speeds[0], speeds[1])
+        try:
+            self._track_others(pv, sp, diagnostics)
+        except Exception:  # a tracking fault costs the next bumpless take-over, never the cycle
+            log.exception("controller tracking fault at t=%.1f s", t_s)
         transitions, self._pending = tuple(self._pending), []
         return CycleResult(
             t_s=t_s,
@@ -195,6 +200,7 @@ class ControlCore:
         applied = self.applied
         sick = self._health(pv)
         diagnostics: dict = {}
+        self._in_command = None
         if mode == Mode.STOPPED:
             self.run = (False, False)
             return (0.0, 0.0), "ok", diagnostics
@@ -203,8 +209,6 @@ class ControlCore:
                 raise RuntimeError(f"{mode} without a speed plan")
             tau = t_s - self._plan_t0
             self.run = (True, self._plan.nps2_running(tau))
-            self._track_all(pv, sp)
-            diagnostics = dict(getattr(self.operating, "last_diagnostics", {}) or {})
             if tau >= self._plan.duration_s:
                 flow_ok = pv.flow_ok and pv.flow_m3_s < self.settings.startup.stopped_flow_m3_s
                 if mode == Mode.STARTING or flow_ok or tau >= 2 * self._plan.duration_s:
@@ -215,13 +219,13 @@ class ControlCore:
                         self.run = (False, False)
             return self._plan.speeds(tau), "ok", diagnostics
         if mode == Mode.MANUAL:
-            self._track_all(pv, sp)
             return self.op.manual_speeds or applied, "ok", diagnostics
         if mode == Mode.AUTO:
             if sick:
                 self._fall_back("pid" if pv.flow_ok else "hold", sick, t_s)
                 return self._decide(pv, sp, t_s)
             out = self.operating.step(pv, sp, applied)
+            self._in_command = self.operating
             if out.status in ("qp_failed", "handover_pid", "estimator_fault", "flow_bad"):
                 if out.status == "handover_pid" and self.operating is not self.pid:
                     self._fall_back("pid", "MPC fallback ladder reached the PID", t_s)
@@ -229,19 +233,14 @@ class ControlCore:
                     self._fall_back("pid", "estimator innovation out of bounds", t_s)
                 if self.modes.mode == Mode.FALLBACK:
                     return self._decide(pv, sp, t_s)
-            if self.operating is not self.pid:
-                self.pid.track(pv, sp, out.speeds)
             return out.speeds, out.status, dict(out.diagnostics)
         if mode == Mode.FALLBACK:
             if self.modes.fallback_kind == "hold" or not pv.flow_ok:
                 if pv.flow_ok and not sick and not self.modes.fallback_by_operator:
                     self._fall_back("pid", "flow measurement back", t_s)
-                self._track_all(pv, sp)
                 return applied, "hold", diagnostics
             out = self.pid.step(pv, sp, applied)
-            if self.operating is not self.pid:
-                self.operating.track(pv, sp, out.speeds)
-                diagnostics = dict(getattr(self.operating, "last_diagnostics", {}) or {})
+            self._in_command = self.pid
             diagnostics.update(out.diagnostics)
             if sick is None:
                 self._healthy += 1
@@ -255,9 +254,14 @@ class ControlCore:
             return out.speeds, out.status, diagnostics
         raise AssertionError(f"unhandled mode {mode}")
 
-    def _track_all(self, pv: ProcessValues, sp: float) -> None:
-        if not pv.flow_ok:
-            return
-        self.operating.track(pv, sp, self.applied)
-        if self.pid is not self.operating:
-            self.pid.track(pv, sp, self.applied)
+    def _track_others(self, pv: ProcessValues, sp: float, diagnostics: dict) -> None:
+        """Controllers not in command follow the speeds applied this cycle, for a bumpless take-over."""
+        for ctl in {id(c): c for c in (self.operating, self.pid)}.values():
+            if ctl is self._in_command:
+                continue
+            if ctl is self.pid and not pv.flow_ok:
+                continue  # the PID has nothing to track without a flow; the MPC bridges the gap itself
+            ctl.track(pv, sp, self.applied)
+            if ctl is self.operating and ctl is not self.pid:
+                for k, v in (getattr(ctl, "last_diagnostics", None) or {}).items():
+                    diagnostics.setdefault(k, v)

@@ -76,8 +76,6 @@ class ValidationSettings(Frozen):
     frozen_cycles: int = Field(5, ge=2, le=10000, description="identical readings in a row = frozen sensor")
     flow_max_step_m3_s: float = Field(0.05, gt=0.0, le=10.0, description="largest credible change per cycle")
     pressure_max_step_bar: float = Field(3.0, gt=0.0, le=100.0, description="largest credible change per cycle")
-    nis_threshold: float = Field(25.0, gt=0.0, description="normalised innovation squared above this is suspect")
-    nis_cycles: int = Field(3, ge=1, le=1000, description="suspect cycles in a row = estimator fault")
 
 
 class ControllerSettings(Frozen):

@@ -15,13 +15,16 @@ __all__ = ["main", "build_parser"]
 def _cmd_study(args: argparse.Namespace) -> int:
     from controller.registry import CONTROLLER_NAMES
     from controller.settings import load_controller_settings
-    from oilpipe.config import load_plant_config
+    from oilpipe.config import default_config_dir, load_plant_config
     from oilpipe.scenarios import load_scenario
     from oilpipe.study import run_scenario, terminal_progress, write_outputs
 
     scenario = load_scenario(args.scenario)
     plant = load_plant_config(args.config)
-    settings = load_controller_settings(args.controller_config)
+    ctl_path = args.controller_config
+    if ctl_path is None and scenario.controller_config is not None:
+        ctl_path = default_config_dir() / scenario.controller_config
+    settings = load_controller_settings(ctl_path)
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     unknown = [c for c in names if c not in CONTROLLER_NAMES]
     if unknown or not names:

@@ -143,6 +143,9 @@ class Scenario(Frozen):
     duration_s: float = Field(gt=0.0, le=30 * 86400.0)
     cycle_s: float = Field(2.0, gt=0.0, le=60.0)
     plant_model: Literal["lumped", "moc"] = "lumped"
+    controller_config: str | None = Field(
+        None, description="controller TOML designed for this scenario's plant (relative to config/); None: the default"
+    )
     startup_s: float = Field(
         1800.0, ge=0.0, description="pressurisation: the start-up ramp reaches the operating point by then [s]"
     )

@@ -108,6 +108,11 @@ def _row(t: float, out: PlantOutputs, readings: dict, res: CycleResult) -> dict:
         "disturbance_estimate_m3_s": float(d.get("disturbance_estimate_m3_s", math.nan)),
         "a_hat": float(d.get("a_hat", math.nan)),
         "qp_status": str(d.get("qp_status", "")),
+        "slack_max": float(d.get("slack_max", math.nan)),
+        "nis": float(d.get("nis", math.nan)),
+        "viscosity_estimate_m2_s": float(d.get("viscosity_estimate_m2_s", math.nan)),
+        "target_flow_m3_s": float(d.get("target_flow_m3_s", math.nan)),
+        "setpoint_reachable": d.get("setpoint_reachable", ""),
         "fallback_rung": float(d.get("fallback_rung", 0) or 0),
         "mode": str(res.mode),
         "status": res.status,
@@ -322,7 +327,8 @@ TIMESERIES_COLUMNS = (
     "t_s", "flow_true_m3_s", "flow_measured_m3_s", "setpoint_m3_s", "nps1_speed_cmd", "nps2_speed_cmd",
     "nps1_speed", "nps2_speed", "nps1_suction_bar", "nps1_discharge_bar", "nps2_suction_bar",
     "nps2_discharge_bar", "min_line_bar", "max_pressure_bar", "viscosity_m2_s", "flow_estimate_m3_s",
-    "disturbance_estimate_m3_s", "a_hat", "qp_status", "fallback_rung", "mode", "status", "compute_ms",
+    "disturbance_estimate_m3_s", "a_hat", "nis", "viscosity_estimate_m2_s", "target_flow_m3_s", "slack_max",
+    "setpoint_reachable", "qp_status", "fallback_rung", "mode", "status", "compute_ms",
 )
 
 

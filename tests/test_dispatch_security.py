@@ -20,7 +20,7 @@ async def refused(coro) -> int | str:
         client = await coro
     except UaStatusCodeError as exc:
         return exc.code
-    except (UaError, OSError, asyncio.TimeoutError) as exc:
+    except (TimeoutError, UaError, OSError) as exc:
         return type(exc).__name__
     await client.disconnect()
     raise AssertionError("expected a refusal")
