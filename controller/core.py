@@ -23,6 +23,7 @@ from controller.split import SplitMap
 from controller.startup import SpeedPlan, startup_plan, stop_plan
 from controller.validation import SignalRanges, Validator
 from oilpipe.config import PlantConfig
+from oilpipe.signals import station_tag
 
 __all__ = ["CycleResult", "ControlCore"]
 
@@ -105,13 +106,29 @@ class ControlCore:
             self._plan_t0 = t_s
             self.run = (True, False)
         elif command == "stop":
-            flow = self.validator._tracks.get(FLOW_TAG)
-            q = flow.last_good if flow and flow.last_good is not None else self.split.flow_for_speeds(self.applied)
-            self._plan = stop_plan(self.split, self.applied, q, self.settings.startup.stop_duration_s, self.settings.startup)
-            self._plan_t0 = t_s
+            self._begin_stop(t_s)
         elif command == "manual" and self.op.manual_speeds is None:
             self.op.manual_speeds = self.applied
         return tr
+
+    def _begin_stop(self, t_s: float) -> None:
+        q = self.validator.last_good(FLOW_TAG)
+        if q is None:
+            q = self.split.flow_for_speeds(self.applied)
+        self._plan = stop_plan(self.split, self.applied, q, self.settings.startup.stop_duration_s, self.settings.startup)
+        self._plan_t0 = t_s
+
+    def _check_trips(self, readings: dict, t_s: float) -> None:
+        """A tripped station ends operation: a controlled stop of what still runs, never a restart."""
+        names = [s.name for s in self.plant.pipeline.stations[:2]]
+        tripped = [n for n in names if bool(readings.get(station_tag(n, "tripped")) or False)]
+        if not tripped:
+            return
+        tr = self.modes.protective_stop(f"station tripped: {', '.join(tripped)}", t_s)
+        if tr:
+            log.warning("%s: controlled stop", tr.reason)
+            self._pending.append(tr)
+            self._begin_stop(t_s)
 
     def set_setpoint(self, flow_m3_s: float) -> None:
         lim = self.plant.limits
@@ -139,6 +156,7 @@ class ControlCore:
     def step(self, readings: dict[str, float | None], t_s: float) -> CycleResult:
         t0 = time.perf_counter()
         verdict = self.validator.validate(readings, t_s)
+        self._check_trips(readings, t_s)
         pv = verdict.pv
         sp = self.op.setpoint_m3_s
         diagnostics: dict[str, float | str | bool] = {}

@@ -86,6 +86,12 @@ class ModeMachine:
             return tr
         return None
 
+    def protective_stop(self, reason: str, t_s: float) -> Transition | None:
+        """The controller itself starts a controlled stop (a station tripped): from any running state."""
+        if self.mode in (Mode.STARTING, Mode.AUTO, Mode.FALLBACK, Mode.MANUAL):
+            return self._go(Mode.STOPPING, t_s, reason, "controller")
+        return None
+
     def sequence_done(self, t_s: float) -> Transition | None:
         if self.mode == Mode.STARTING:
             return self._go(Mode.AUTO, t_s, "start-up complete", "sequence")

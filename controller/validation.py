@@ -98,6 +98,10 @@ class Validator:
         fallback = tr.last_good if tr.last_good is not None else math.nan
         return fallback, reason
 
+    def last_good(self, name: str) -> float | None:
+        tr = self._tracks.get(name)
+        return tr.last_good if tr else None
+
     def validate(self, readings: dict[str, float | None], t_s: float) -> Verdict:
         reasons: dict[str, str] = {}
         values: dict[str, float] = {}

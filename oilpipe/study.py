@@ -36,7 +36,7 @@ from oilpipe.scenarios import (
     SensorFaultEvent,
     StationTripEvent,
 )
-from oilpipe.signals import measurement_names
+from oilpipe.signals import measurement_names, station_tag
 from plant_sim.model import PlantOutputs, make_plant
 from plant_sim.plc import (
     PlcConfig,
@@ -83,6 +83,15 @@ def _station_index(plant: PlantConfig, name: str) -> int:
     if name.lower() not in low:
         raise ValueError(f"unknown station {name!r}; stations are {names}")
     return low.index(name.lower())
+
+
+def station_states(plcs: StationPlcs, cfg: PlantConfig) -> dict[str, bool]:
+    """The station PLCs' state bits, under their tag names, as the controller reads them."""
+    out: dict[str, bool] = {}
+    for st, status in zip(cfg.pipeline.stations, plcs.status(), strict=True):
+        for role in ("running", "tripped", "local_mode", "cutback_active"):
+            out[station_tag(st.name, role)] = bool(getattr(status, role))
+    return out
 
 
 def _row(t: float, out: PlantOutputs, readings: dict, res: CycleResult) -> dict:
@@ -173,6 +182,7 @@ def run_scenario(
                 core.command(ev.command, t, user="scenario")
             # plant_fault events concern the plant process (HIL) and do nothing offline
         readings = sensors.read(true_signals(out, cfg.pipeline), t)
+        readings |= station_states(plcs, cfg)
         res = core.step(readings, t)
         record.rows.append(_row(t, out, readings, res))
         record.transitions += [

@@ -108,7 +108,6 @@ class DispatchServer:
         self._last: dict[ua.NodeId, tuple[Any, int]] = {}
         self._unsubscribe_audit = None
         self.publish_ms = 0.0
-        handle.setpoint_rate_m3_s_per_min = config.commands.setpoint_ramp_m3_s_per_min
 
     def _record(self, rec: AuditRecord) -> None:
         self.audit.append(rec)

@@ -63,9 +63,9 @@ class SecurityConfig(Frozen):
 
 
 class CommandConfig(Frozen):
-    setpoint_ramp_m3_s_per_min: float = Field(
-        0.05, gt=0.0, le=1.0, description="rate the active setpoint moves toward a new target [m3/s per min]"
-    )
+    """Limits on operator commands. The setpoint ramp itself is the handle's (the service's
+    ``control.setpoint_rate_m3_s_per_min``); engineers may change it live (Tuning/SetpointRampRate)."""
+
     setpoint_min_interval_s: float = Field(
         2.0, ge=0.0, le=3600.0, description="least time between two accepted setpoint writes [s]"
     )
