@@ -12,7 +12,14 @@ import pytest
 from asyncua import Client, ua
 from asyncua.crypto import security_policies
 from test_dispatch_harness import CLIENT_URI, PASSWORDS, make_pki, write_test_users
-from test_service_support import ProcessSet, free_port, read_plant, service_toml, wait_until, write_scenario
+from test_service_support import (
+    ProcessSet,
+    free_port,
+    read_plant,
+    service_toml,
+    wait_until,
+    write_scenario,
+)
 
 from controller.service.dispatch_config import NAMESPACE_URI
 

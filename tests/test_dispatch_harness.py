@@ -2,7 +2,8 @@
 
 Imported by the other ``test_dispatch_*`` modules (pytest puts ``tests/`` on
 the path); its own tests check the rig itself. The cycle is the service's:
-``handle.apply_pending``, sensors, ``core.step``, plant step,
+``handle.apply_pending``, sensors and station PLC states, ``core.step``, the PLCs' command
+scan and the plant step (as ``oilpipe.study``),
 ``handle.publish``, ``server.publish``, on a simulated clock (2 s a cycle)
 that runs as fast as asked. Clients are real asyncua clients over
 127.0.0.1 with certificates made here, in ``tmp_path``.
@@ -33,7 +34,16 @@ from oilpipe.hydraulics.line import Line
 from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
 from oilpipe.scenarios import NoiseConfig
 from oilpipe.signals import measurement_names
+from oilpipe.study import station_states
 from plant_sim.model import make_plant
+from plant_sim.plc import (
+    StationCommand,
+    StationPlcs,
+    SupervisorCommands,
+    load_plc_config,
+    station_inputs,
+    step_with_plcs,
+)
 from plant_sim.sensors import Sensors, true_signals
 
 PASSWORDS = {"vera": "viewer-password-1", "otto": "operator-password-1", "erik": "engineer-password-1"}
@@ -127,6 +137,11 @@ class Rig:
         else:
             self.plant = make_plant(self.plant_cfg)
         self.plant.set_viscosity(nu)
+        self.nu = nu
+        out = self.plant.outputs
+        # The station PLCs stand between the core and the drives, as in the study and the plant process.
+        self.plcs = StationPlcs(load_plc_config(), self.plant_cfg, tuple(out.running), tuple(out.speeds))
+        self.heartbeat = 0
         self.sensors = Sensors(noise or NoiseConfig(seed=7), measurement_names(self.plant_cfg.pipeline))
         self.handle = ControllerHandle(self.core)
         self.server = DispatchServer(self.handle, self.plant_cfg, self.config)
@@ -149,10 +164,13 @@ class Rig:
         for _ in range(n):
             self.handle.apply_pending(self.t, self.cycle_s)
             readings = self.sensors.read(true_signals(self.out, self.plant_cfg.pipeline), self.t)
+            readings |= station_states(self.plcs, self.plant_cfg)
             res = self.core.step(readings, self.t)
-            for i, run in enumerate(res.run):
-                self.plant.set_running(i, run)
-            self.out = self.plant.step(res.speeds, self.cycle_s)
+            self.heartbeat += 1
+            commands = SupervisorCommands(heartbeat=self.heartbeat, stations=tuple(
+                StationCommand(run=r, speed_setpoint=v) for r, v in zip(res.run, res.speeds, strict=True)))
+            self.out = step_with_plcs(self.plant, self.plcs, commands, self.cycle_s, self.nu)
+            self.plcs.scan_interlocks(self.out.time_s, self.cycle_s, station_inputs(self.out))
             self.handle.publish(res, overrun=False)
             await self.server.publish(res)
             self.results.append(res)

@@ -59,7 +59,7 @@ from controller.service.dispatch_users import UserStore
 from controller.service.handle import AuditRecord, ControllerHandle
 from oilpipe.config import PlantConfig
 
-__all__ = ["DispatchServer"]
+__all__ = ["DispatchServer", "SharedValue"]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +75,21 @@ _OPERATION = {
     Mode.MANUAL: "manual",
     Mode.STOPPED: "off",
 }
+
+
+class SharedValue(ua.DataValue):
+    """A DataValue that monitored items may share instead of deep-copying.
+
+    asyncua deep-copies the value for every monitored item on every change
+    (some 20 us each, the largest cost of a cycle with many subscribers).
+    The values this server writes are scalars in a new DataValue each time,
+    never changed afterwards, so one copy serves every monitored item.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo) -> SharedValue:
+        return self
 
 
 _INITIAL_VALUE = {ua.VariantType.Double: 0.0, ua.VariantType.Boolean: False, ua.VariantType.String: "",
@@ -205,8 +220,8 @@ class DispatchServer:
         self._last[nodeid] = key
         now = now or datetime.now(UTC)
         await self.server.write_attribute_value(
-            nodeid, ua.DataValue(ua.Variant(value, spec.vtype), StatusCode=status, SourceTimestamp=now,
-                                 ServerTimestamp=now))
+            nodeid, SharedValue(ua.Variant(value, spec.vtype), StatusCode=status, SourceTimestamp=now,
+                                ServerTimestamp=now))
 
     async def _publish_static(self) -> None:
         assert self.space is not None
