@@ -79,7 +79,13 @@ def _run(tmp: Path, scenario: Path | str, lockstep: bool, cycles: int | None, ti
                   "--admin-port", "0", "--log-level", "WARNING"]
     plant_args += ["--lockstep"] if lockstep else ["--time-scale", str(time_scale)]
     plant, pinfo = _start(plant_args, tmp / "plant.err")
-    ctl_args = [sys.executable, "-m", "controller.service.main", "--port", str(pinfo["modbus"]["port"]),
+    f = 1.0 / time_scale  # budgets and timeouts shrink with the wall period
+    (tmp / "service.toml").write_text(
+        f"[plant]\ntimeout_s = {0.25 * f:g}\nretries = {1 if time_scale <= 2 else 0}\n"
+        f"[cycle]\nread_budget_s = {0.3 * f:g}\ncompute_budget_s = {0.4 * f:g}\nwrite_budget_s = {0.3 * f:g}\n"
+        f"publish_budget_s = {0.1 * f:g}\nrecord_budget_s = {0.2 * f:g}\n")
+    ctl_args = [sys.executable, "-m", "controller.service.main", "--config", str(tmp / "service.toml"),
+                "--port", str(pinfo["modbus"]["port"]),
                 "--controller", controller, "--historian", str(tmp / "h.sqlite"), "--state", str(tmp / "s.json"),
                 "--metrics-port", "0", "--log-level", "WARNING", "--time-scale", str(time_scale)]
     if lockstep:

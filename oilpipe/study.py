@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.core import ControlCore, CycleResult
+from controller.core import ControlCore
 from controller.modes import Mode
 from controller.settings import ControllerSettings
 from oilpipe import metrics as m
@@ -50,7 +50,7 @@ from plant_sim.plc import (
 )
 from plant_sim.sensors import Sensors, true_signals
 
-__all__ = ["RunRecord", "run_scenario", "evaluate", "write_outputs", "Progress"]
+__all__ = ["RunRecord", "record_row", "run_scenario", "evaluate", "write_outputs", "Progress"]
 
 BAND_FRACTION = 0.02
 PROFILE_MOMENTS_FRACTIONS = (0.0, 0.1, 0.2, 0.45, 1.0)
@@ -94,15 +94,30 @@ def station_states(plcs: StationPlcs, cfg: PlantConfig) -> dict[str, bool]:
     return out
 
 
-def _row(t: float, out: PlantOutputs, readings: dict, res: CycleResult) -> dict:
-    d = res.diagnostics
+def record_row(
+    t_s: float,
+    out: PlantOutputs,
+    flow_measured_m3_s: float | None,
+    setpoint_m3_s: float,
+    speed_cmd: tuple[float, float],
+    diagnostics: dict,
+    mode: str,
+    status: str,
+    compute_ms: float,
+) -> dict:
+    """One cycle of a record: the true plant state at t and what the controller decided then.
+
+    The offline study and the HIL runner (``oilpipe.hil``) both build their
+    records with it, so their metrics are computed from the same columns.
+    """
+    d = diagnostics
     return {
-        "t_s": t,
+        "t_s": t_s,
         "flow_true_m3_s": out.flow_m3_s,
-        "flow_measured_m3_s": readings.get("flow_m3_s") if readings.get("flow_m3_s") is not None else math.nan,
-        "setpoint_m3_s": res.setpoint_m3_s,
-        "nps1_speed_cmd": res.speeds[0],
-        "nps2_speed_cmd": res.speeds[1],
+        "flow_measured_m3_s": math.nan if flow_measured_m3_s is None else flow_measured_m3_s,
+        "setpoint_m3_s": setpoint_m3_s,
+        "nps1_speed_cmd": speed_cmd[0],
+        "nps2_speed_cmd": speed_cmd[1],
         "nps1_speed": out.speeds[0],
         "nps2_speed": out.speeds[1],
         "nps1_suction_bar": out.suction_bar[0],
@@ -113,20 +128,28 @@ def _row(t: float, out: PlantOutputs, readings: dict, res: CycleResult) -> dict:
         "min_line_bar": out.min_line_bar,
         "max_pressure_bar": out.max_pressure_bar,
         "viscosity_m2_s": out.viscosity_m2_s,
-        "flow_estimate_m3_s": float(d.get("flow_estimate_m3_s", math.nan)),
-        "disturbance_estimate_m3_s": float(d.get("disturbance_estimate_m3_s", math.nan)),
-        "a_hat": float(d.get("a_hat", math.nan)),
-        "qp_status": str(d.get("qp_status", "")),
-        "slack_max": float(d.get("slack_max", math.nan)),
-        "nis": float(d.get("nis", math.nan)),
-        "viscosity_estimate_m2_s": float(d.get("viscosity_estimate_m2_s", math.nan)),
-        "target_flow_m3_s": float(d.get("target_flow_m3_s", math.nan)),
+        "flow_estimate_m3_s": _num(d.get("flow_estimate_m3_s")),
+        "disturbance_estimate_m3_s": _num(d.get("disturbance_estimate_m3_s")),
+        "a_hat": _num(d.get("a_hat")),
+        "qp_status": str(d.get("qp_status", "") or ""),
+        "slack_max": _num(d.get("slack_max")),
+        "nis": _num(d.get("nis")),
+        "viscosity_estimate_m2_s": _num(d.get("viscosity_estimate_m2_s")),
+        "target_flow_m3_s": _num(d.get("target_flow_m3_s")),
         "setpoint_reachable": d.get("setpoint_reachable", ""),
-        "fallback_rung": float(d.get("fallback_rung", 0) or 0),
-        "mode": str(res.mode),
-        "status": res.status,
-        "compute_ms": res.compute_ms,
+        "fallback_rung": _num(d.get("fallback_rung"), 0.0),
+        "mode": mode,
+        "status": status,
+        "compute_ms": compute_ms,
     }
+
+
+def _num(v, default: float = math.nan) -> float:
+    """A diagnostic as a float; absent or not a number gives ``default``."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return default
 
 
 def run_scenario(
@@ -184,7 +207,10 @@ def run_scenario(
         readings = sensors.read(true_signals(out, cfg.pipeline), t)
         readings |= station_states(plcs, cfg)
         res = core.step(readings, t)
-        record.rows.append(_row(t, out, readings, res))
+        record.rows.append(
+            record_row(t, out, readings.get("flow_m3_s"), res.setpoint_m3_s, res.speeds, res.diagnostics,
+                       str(res.mode), res.status, res.compute_ms)
+        )
         record.transitions += [
             {"t_s": tr.t_s, "from": str(tr.source), "to": str(tr.target), "reason": tr.reason, "by": tr.by}
             for tr in res.transitions

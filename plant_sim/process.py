@@ -364,6 +364,8 @@ class ProcessOptions:
     """Extra wall time per model step (a slow model), to show that answers do not wait for it."""
     max_lag_cycles: int = 10
     """Real time: when this far behind, skip ahead instead of catching up."""
+    truth_log: str | None = None
+    """JSON-lines file of the true plant state after every step (analysis of HIL runs, never control)."""
 
 
 class PlantProcess:
@@ -393,6 +395,12 @@ class PlantProcess:
         self.overruns = 0
         self.skipped_cycles = 0
         self._clock: asyncio.Task | None = None
+        self._truth = open(options.truth_log, "w", buffering=1 << 16) if options.truth_log else None  # noqa: SIM115
+        self._write_truth()
+
+    def _write_truth(self) -> None:
+        if self._truth is not None:
+            self._truth.write(json.dumps(truth_record(self.core.outputs)) + "\n")
 
     # ---------------------------------------------------------------- life cycle
     async def start(self) -> dict[str, Any]:
@@ -423,10 +431,14 @@ class PlantProcess:
             await self.opcua.stop()
         await self.modbus.stop()
         self._executor.shutdown(wait=True)
+        if self._truth is not None:
+            self._truth.close()
+            self._truth = None
 
     # ---------------------------------------------------------------- stepping
     def _step_blocking(self, commands: dict[str, object], overruns: int):
         result = self.core.step(commands, overruns)
+        self._write_truth()
         if self.options.step_delay_s > 0.0:
             time.sleep(self.options.step_delay_s)
         return result
@@ -585,6 +597,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="step only on the client's step requests (deterministic HIL)")
     parser.add_argument("--cycle-s", type=float, default=None, help="control cycle (default: the scenario's, 2 s)")
     parser.add_argument("--step-delay-s", type=float, default=0.0, help=argparse.SUPPRESS)
+    parser.add_argument("--truth-log", default=None, metavar="FILE",
+                        help="write the true plant state after every step as JSON lines (HIL analysis)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
@@ -596,6 +610,16 @@ def _default_scenario(config: PlantConfig) -> Scenario:
         startup_s=0.0,
         viscosity=(ViscosityStep(t_s=0.0, m2_s=config.pipeline.viscosity_m2_s),),
     )
+
+
+def truth_record(out: PlantOutputs) -> dict[str, Any]:
+    """The true state the study's metrics need, one JSON object per step."""
+    return {
+        "t_s": round(out.time_s, 6), "flow_m3_s": out.flow_m3_s, "speeds": list(out.speeds),
+        "running": list(out.running), "suction_bar": list(out.suction_bar), "discharge_bar": list(out.discharge_bar),
+        "min_line_bar": out.min_line_bar, "max_pressure_bar": out.max_pressure_bar,
+        "viscosity_m2_s": out.viscosity_m2_s,
+    }
 
 
 def build(args: argparse.Namespace) -> tuple[PlantCore, ProcessOptions]:
@@ -611,7 +635,7 @@ def build(args: argparse.Namespace) -> tuple[PlantCore, ProcessOptions]:
     options = ProcessOptions(
         host=args.host, port=args.port, admin_port=args.admin_port, opcua=args.opcua,
         opcua_endpoint=args.opcua_endpoint, time_scale=args.time_scale, lockstep=args.lockstep,
-        step_delay_s=max(args.step_delay_s, 0.0),
+        step_delay_s=max(args.step_delay_s, 0.0), truth_log=args.truth_log,
     )
     if not (math.isfinite(options.time_scale) and options.time_scale > 0.0):
         raise ConfigError(f"--time-scale {options.time_scale}: must be a positive number")

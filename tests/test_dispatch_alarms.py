@@ -113,6 +113,14 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
                     ACK, ua.Variant(acked.EventId, ua.VariantType.ByteString), ua.LocalizedText("again"))
             assert exc.value.code == ua.StatusCodes.BadConditionBranchAlreadyAcked
 
+            # ConditionRefresh replays the retained conditions to a (re)connecting client.
+            before = {n: len(events.named(n)) for n in ("NPS1DifferentialHigh", "FallbackActive", "SensorBad")}
+            await op.get_node(ua.NodeId(ua.ObjectIds.ConditionType)).call_method(
+                ua.NodeId(ua.ObjectIds.ConditionType_ConditionRefresh),
+                ua.Variant(sub.subscription_id, ua.VariantType.UInt32))
+            await asyncio.sleep(0.3)
+            assert {n: len(events.named(n)) - k for n, k in before.items()} == dict.fromkeys(before, 1)
+
             # The fault clears: the PID takes over again, then Auto; SensorBad and Fallback clear,
             # stay retained until acknowledged; AcknowledgeAll acknowledges the rest.
             rig.sensors.clear_faults()
@@ -131,6 +139,20 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             assert events.named("SensorBad")[-1].Retain is False
             assert any(r.user == "otto" and r.action == "acknowledge FallbackActive" and r.accepted
                        for r in rig.server.audit)
+
+            # The service reports the plant link down: PlantLinkLost, the measurements Uncertain.
+            rig.server.set_plant_link(False)
+            await rig.server.publish(rig.results[-1])  # what the service does without a fresh result
+            await asyncio.sleep(0.3)
+            lost = events.named("PlantLinkLost")
+            assert len(lost) == 1 and lost[0].Severity == 900 and getattr(lost[0], "ActiveState/Id") is True
+            assert (await flow_node.read_data_value(raise_on_bad_status=False)).StatusCode.value \
+                == ua.StatusCodes.UncertainLastUsableValue
+            assert await (await pipeline_node(viewer, "PlantLinkOk")).read_value() is False
+            rig.server.set_plant_link(True)
+            await settle(rig, 1)
+            assert getattr(events.named("PlantLinkLost")[-1], "ActiveState/Id") is False
+            assert (await flow_node.read_data_value(raise_on_bad_status=False)).StatusCode.is_good()
 
             # Subscribers got a notification for the Flow values written each cycle.
             assert len(changes.values) >= 5
@@ -155,6 +177,30 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             await vsub.delete()
         finally:
             await op.disconnect()
+            await viewer.disconnect()
+            await rig.stop()
+
+    asyncio.run(main())
+
+
+def test_mpc_diagnostics_are_published_good(tmp_path):
+    async def main():
+        rig = await Rig(tmp_path, operating="mpc").start()
+        viewer = await connect(rig, "vera")
+        try:
+            res = await rig.step(30)
+            assert res.mode == Mode.AUTO
+            d = res.diagnostics
+            for path, key in (("FlowEstimate", "flow_estimate_m3_s"),
+                              ("DisturbanceEstimate", "disturbance_estimate_m3_s"), ("ModelParameterA", "a_hat")):
+                dv = await (await pipeline_node(viewer, path)).read_data_value(raise_on_bad_status=False)
+                assert dv.StatusCode.is_good(), path
+                assert dv.Value.Value == pytest.approx(float(d[key])), path
+            assert 0.0 < d["a_hat"] < 1.0
+            assert await (await pipeline_node(viewer, "FlowEstimate")).read_value() == pytest.approx(0.55, abs=0.02)
+            assert await (await pipeline_node(viewer, "SolverStatus")).read_value() == d["qp_status"] != ""
+            assert await (await pipeline_node(viewer, "OperationMode")).read_value() == "mpc"
+        finally:
             await viewer.disconnect()
             await rig.stop()
 

@@ -42,6 +42,8 @@ async def call_status(obj, method, *args) -> int:
 def test_operator_setpoint_is_followed_and_bad_writes_change_nothing(tmp_path):
     async def main():
         rig = await Rig(tmp_path).start()
+        own: list = []
+        rig.server.add_audit_listener(own.append)
         op = await connect(rig, "otto")
         viewer = await connect(rig, "vera")
         eng = await connect(rig, "erik")
@@ -123,6 +125,9 @@ def test_operator_setpoint_is_followed_and_bad_writes_change_nothing(tmp_path):
             assert any(r.user == "otto" and r.action == "setpoint" and not r.accepted and "outside" in r.detail
                        for r in audit)
             assert any(r.user == "erik" and r.action == "write Tuning/SetpointRampRate" and r.accepted for r in audit)
+            # The dispatch server's own decisions go to its listeners too (the handle's to the handle's).
+            assert any(r.user == "vera" and not r.accepted for r in own)
+            assert not any(r.action == "setpoint" for r in own)
         finally:
             for c in (op, viewer, eng):
                 await c.disconnect()

@@ -127,3 +127,30 @@ def test_unece_unit_ids():
     assert unece_unit_id("MQS") == 5067091
     assert unece_unit_id("BAR") == 4342098
     assert unece_unit_id("C26") == 4403766
+
+
+def test_example_users_file_reads_and_lets_nobody_in(tmp_path):
+    example = default_config_dir() / "users.example.toml"
+    users = read_users(example)
+    assert {u.role for u in users.values()} == {"viewer", "operator", "engineer"}
+    store = UserStore(example)
+    for name in users:
+        for guess in ("", "PLACEHOLDER", name, "password"):
+            assert store.authenticate(name, guess) is None
+
+
+def test_every_variable_and_alarm_is_documented():
+    from controller.service.dispatch_alarms import alarm_definitions
+    from controller.service.dispatch_config import AlarmConfig
+    from controller.service.dispatch_space import pipeline_methods, pipeline_variables
+    from controller.validation import default_ranges
+    from oilpipe.config import PlantConfig
+
+    doc = (default_config_dir().parent / "docs" / "dispatch-opcua.md").read_text()
+    plant = PlantConfig()
+    paths = [v.path for v in pipeline_variables(plant, default_ranges(plant.pipeline), 2.0)]
+    paths = [p.replace("NPS2", "NPS1") for p in paths]  # NPS2 is documented as "the same six"
+    missing = [p for p in paths + [m.path for m in pipeline_methods()] if f"`{p}`" not in doc]
+    missing += [d.name for d in alarm_definitions(plant, AlarmConfig())
+                if d.name not in doc and d.name.replace("NPS2", "NPS1") not in doc]
+    assert not missing, f"not in docs/dispatch-opcua.md: {missing}"

@@ -123,3 +123,47 @@ def test_metrics_page_has_the_figures():
     assert 'oilpipe_controller_link_failures_total{category="timeout"} 3' in text
     assert 'oilpipe_controller_cycle_duration_seconds{quantile="0.99"} 0.012' in text
     assert "# TYPE oilpipe_controller_cycle_duration_seconds summary" in text
+
+
+def test_warm_restart_state_round_trip_and_age(tmp_path):
+    from controller.core import ControlCore
+    from controller.service.persist import capture_state, load_state, save_state
+    from controller.settings import ControllerSettings
+    from oilpipe.config import PlantConfig
+
+    core = ControlCore(PlantConfig(), ControllerSettings(), 2.0, 0.6, operating="pid")
+    core.take_over((0.8, 0.55), (True, True), Mode.AUTO, 10.0)
+    path = tmp_path / "state.json"
+    save_state(path, capture_state(core, 10.0, heartbeat=4711))
+    state, why = load_state(path, max_age_s=60.0, operating="pid")
+    assert state is not None and "old" in why
+    assert (state["mode"], state["heartbeat"], state["setpoint_m3_s"], state["applied"]) == ("Auto", 4711, 0.6,
+                                                                                               [0.8, 0.55])
+    assert load_state(path, 60.0, "pid", now_wall=state["saved_wall"] + 61.0)[0] is None  # too old
+    assert load_state(path, 60.0, "mpc")[0] is None  # written for another controller
+    path.write_text("{not json")
+    state, why = load_state(path, 60.0, "pid")
+    assert state is None and "unreadable" in why
+    assert not list(tmp_path.glob("*.tmp"))  # the atomic write leaves no temporary file
+
+
+def test_operator_requests_reach_the_event_log_with_the_user(tmp_path):
+    from controller.service.handle import RequestRefused
+    from controller.service.historian import read_events
+    from controller.service.main import ControllerService
+
+    cfg = load_service_config(None, {"historian.path": str(tmp_path / "h.sqlite"), "telemetry.port": 0,
+                                     "control.operating_controller": "pid", "state.enabled": False})
+
+    async def run():
+        service = ControllerService(cfg)
+        await service.start()
+        with pytest.raises(RequestRefused):
+            service.handle.request("auto", "alice")  # not allowed while Stopped
+        service.handle.set_setpoint(0.6, "bob")
+        await service.close()
+
+    asyncio.run(run())
+    events = read_events(tmp_path / "h.sqlite", "operator_write")
+    assert [(e["user"], e["data"]["action"], e["data"]["accepted"]) for e in events] == [
+        ("alice", "command", False), ("bob", "setpoint", True)]

@@ -10,7 +10,8 @@ from asyncua import Client, ua
 from test_service_support import ProcessSet, free_port, service_toml, wait_until, write_scenario
 
 from controller.service.dispatch_config import NAMESPACE_URI
-from controller.service.historian import read_cycles
+from controller.service.dispatch_security import ensure_server_certificate
+from controller.service.historian import read_cycles, read_events
 
 
 @pytest.fixture
@@ -36,6 +37,9 @@ def test_dispatch_server_runs_inside_the_service(procs, tmp_path):
     sc = write_scenario(tmp_path / "long.toml", "long", 86400.0)
     plant = procs.plant(sc)
     pki = tmp_path / "pki"
+    # One trusted client certificate (the trust store refuses to be empty).
+    ensure_server_certificate(pki / "trusted" / "client.der", tmp_path / "client_key.pem", "urn:test:client",
+                              "127.0.0.1")
     endpoint = f"opc.tcp://127.0.0.1:{free_port()}/oilpipe/controller"
     dispatch = tmp_path / "dispatch.toml"
     dispatch.write_text(
@@ -46,7 +50,6 @@ def test_dispatch_server_runs_inside_the_service(procs, tmp_path):
     )
     cfg = service_toml(tmp_path / "service.toml", tmp_path, plant.modbus_port)
     cfg.write_text(cfg.read_text() + f'\n[dispatch]\nenabled = true\nconfig = "{dispatch}"\n')
-    # Slow the lockstep cycle to about real time x 50 so the anonymous reader sees a live value.
     ctl = procs.controller(cfg, "--controller", "pid")
     db = tmp_path / "historian.sqlite"
     wait_until(lambda: db.exists() and len(read_cycles(db)) >= 20, 60, 0.2, "20 cycles with the dispatch server")
@@ -55,5 +58,25 @@ def test_dispatch_server_runs_inside_the_service(procs, tmp_path):
     assert 0.5 < values["Flow"] < 0.6
     assert 0.5 <= values["Stations.NPS1.SpeedCommand"] <= 1.1
     assert ctl.alive
+    assert not [e for e in read_events(db, "alarm") if e["data"].get("alarm") == "dispatch"]
     ctl.signal(signal.SIGTERM)
     assert ctl.wait(20) == 0
+
+
+def test_a_dispatch_server_that_cannot_start_does_not_stop_control(procs, tmp_path):
+    sc = write_scenario(tmp_path / "long.toml", "long", 86400.0)
+    plant = procs.plant(sc)
+    dispatch = tmp_path / "dispatch.toml"
+    dispatch.write_text(f'endpoint = "opc.tcp://127.0.0.1:{free_port()}/x"\n[security]\nallow_none_endpoint = true\n'
+                        f'trusted_dir = "{tmp_path / "empty"}"\ncertificate = "{tmp_path / "c.der"}"\n'
+                        f'private_key = "{tmp_path / "k.pem"}"\nusers_file = "{tmp_path / "u.toml"}"\n'
+                        f'[history]\nenabled = false\n')
+    cfg = service_toml(tmp_path / "service.toml", tmp_path, plant.modbus_port)
+    cfg.write_text(cfg.read_text() + f'\n[dispatch]\nenabled = true\nconfig = "{dispatch}"\n')
+    ctl = procs.controller(cfg, "--controller", "pid")
+    db = tmp_path / "historian.sqlite"
+    wait_until(lambda: db.exists() and len(read_cycles(db)) >= 20, 60, 0.2, "20 cycles without the dispatch server")
+    assert ctl.alive
+    alarms = [e for e in read_events(db, "alarm") if e["data"].get("alarm") == "dispatch"]
+    assert alarms and alarms[0]["message"].startswith("dispatch server did not start")
+    assert all(r["healthy"] for r in read_cycles(db))

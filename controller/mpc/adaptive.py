@@ -86,6 +86,15 @@ class AdaptiveMpc:
 
     name = "mpc"
 
+    def __new__(cls, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
+        # ``[adaptive.wave] enabled`` selects the wave design model (controller.mpc.wave_mpc): the
+        # same contract, for a plant whose meter sees the stations through pressure waves.
+        if cls is AdaptiveMpc and settings.wave.enabled:
+            from controller.mpc.wave_mpc import WaveMpc
+
+            return WaveMpc(plant_config, settings, cycle_s)
+        return super().__new__(cls)
+
     def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
         if len(plant_config.pipeline.stations) != 2:
             raise ValueError("AdaptiveMpc is designed for a line with two stations")

@@ -20,6 +20,7 @@ __all__ = [
     "RlsSettings",
     "MpcSettings",
     "LadderSettings",
+    "WaveSettings",
     "AdaptiveMpcSettings",
 ]
 
@@ -172,8 +173,70 @@ class LadderSettings(Frozen):
     solution_tolerance: float = Field(1e-5, gt=0.0, le=1e-1, description="residual allowed in the solution check")
 
 
+class WaveSettings(Frozen):
+    """The wave design model (``controller.mpc.wave_model``) and the MPC built on it; off by default.
+
+    With ``enabled`` the MPC predicts with the line's linearised
+    water-hammer equations instead of the rigid-column model (12): the
+    wave travel from each station to the flow meter (|x_meter - x_station| / c,
+    83.5 s and 167 s on the study line with the meter at the tank farm) is
+    in the model, as are the shape of the response and the station
+    pressures' waves. It is the design for the MOC plant
+    (``config/controller-moc.toml``); the lumped plant keeps the default
+    design. See docs/controller-design.md, "Wave design model".
+    """
+
+    enabled: bool = Field(False, description="predict and estimate with the wave design model")
+    substeps: int = Field(1, ge=1, le=8, description="MOC steps per cycle on the design grid [-]")
+    prediction_horizon: int = Field(
+        150, ge=10, le=1000, description="H_p [cycles]; must reach beyond the longest wave delay"
+    )
+    control_horizon: int = Field(3, ge=1, le=50, description="H_u [cycles]")
+    output_weight: float = Field(100.0, gt=0.0, description="Q_w per predicted instant [1/(m^3/s)^2]")
+    move_weight: float = Field(50.0, gt=0.0, description="R_w per station [1/(speed)^2]")
+    split_weight: float = Field(
+        1e-3, ge=0.0, description="squared distance of the rises from the target split, per instant [1/bar^2]"
+    )
+    constraint_stride: int = Field(
+        1, ge=1, le=50, description="pressure limits at every this-many predicted instants (all of the first 5) [-]"
+    )
+    process_noise_friction: float = Field(
+        4e-4, gt=0.0, le=1e3, description="random-walk variance of the friction disturbance g_d per cycle [(Pa/m)^2]"
+    )
+    process_noise_flow: float = Field(
+        1e-10, ge=0.0, le=1.0, description="white noise on every node flow of the model per cycle [(m^3/s)^2]"
+    )
+    initial_friction_variance: float = Field(
+        0.1, gt=0.0, le=1e6, description="P0 of g_d at a (re)start, mapped onto the steady state [(Pa/m)^2]"
+    )
+    jump_friction_variance: float = Field(
+        1.0, ge=0.0, le=1e6, description="on a CUSUM alarm P[g_d, g_d] is raised to at least this (0: off) [(Pa/m)^2]"
+    )
+    pressure_measurements: bool = Field(
+        False, description="the filter also reads the station and route pressure transmitters [-]"
+    )
+    pressure_noise_bar: float = Field(0.02, gt=0.0, le=10.0, description="transmitter noise, 1 sigma (R) [bar]")
+    pressure_bias_noise_bar: float = Field(
+        1e-3, ge=0.0, le=10.0, description="random walk of each transmitter's bias state per cycle, 1 sigma [bar]"
+    )
+    pressure_bias_initial_bar: float = Field(
+        0.3, gt=0.0, le=100.0, description="initial uncertainty of each transmitter's bias, 1 sigma [bar]"
+    )
+    restart_flow_filter_s: float = Field(
+        30.0, gt=0.0, le=3600.0, description="low-pass of the meter used when the filter restarts steady [s]"
+    )
+    restart_min_samples: int = Field(
+        15, ge=1, le=10000, description="meter samples the low-pass needs before it sets g_d at a restart [-]"
+    )
+    steady_init_band: float = Field(
+        0.1, gt=0.0, le=1.0,
+        description="outside setpoint * (1 +- band), or with a station off, the filter restarts steady at the meter [-]",
+    )
+
+
 class AdaptiveMpcSettings(Frozen):
     kalman: KalmanSettings = KalmanSettings()
     rls: RlsSettings = RlsSettings()
     mpc: MpcSettings = MpcSettings()
     ladder: LadderSettings = LadderSettings()
+    wave: WaveSettings = WaveSettings()

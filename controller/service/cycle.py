@@ -67,6 +67,8 @@ def station_tag(station: str, role: str) -> str:
 
 STAGES = ("read", "compute", "write", "publish", "record")
 OVERRUN_FRACTION = 0.1
+PRE_WAKE_S = 0.02
+"""The long wait of a cycle ends this long before the deadline; a short wait ends it on time. [s]"""
 """A cycle that starts more than this share of the period after its deadline is an overrun."""
 
 
@@ -92,8 +94,11 @@ class DeadlineTicker:
             self.t0 = self.clock()
         deadline = self.t0 + self.k * self.period_s
         now = self.clock()
-        if deadline > now:
-            await asyncio.sleep(deadline - now)
+        while deadline > now:
+            # Linux lets a wait of T seconds end up to T / 1000 late (poll/epoll timer slack: 2 ms on a
+            # 2 s cycle), so the long wait stops short of the deadline and a short one (slack ~20 us) ends it.
+            left = deadline - now
+            await asyncio.sleep(left - PRE_WAKE_S if left > 2.0 * PRE_WAKE_S else left)
             now = self.clock()
         lag = now - deadline
         overrun = lag > self.period_s * OVERRUN_FRACTION
@@ -359,6 +364,10 @@ class ControlCycle:
         events, self._pending_events = self._pending_events, []
         stages: dict[str, float] = {}
         c0 = time.perf_counter()
+        if self._busy is not None and self._busy.done():
+            # A step that overran has finished: its speeds were never written; start again from the plant.
+            self._busy = None
+            self._resync = True
 
         # 1. read
         link_up = await self.tagio.refresh()
@@ -451,16 +460,8 @@ class ControlCycle:
         m.link_up, m.healthy = link_up, healthy
         m.link_failures = dict(self.tagio.failures)
         self.handle.overruns = m.overruns
-        if self.historian is not None:
-            row = self._row(t_s, view, result, healthy, link_up, wrote, wrote_coils, overrun, start_lag_s, stages,
-                            events)
-            await self.historian.record(row)
-            m.historian_rows = self.historian.rows
-            if cfg.state.enabled and self.cycle % cfg.state.every_cycles == 0 and not busy:
-                state = capture_state(self.core, t_s, self.heartbeat, view.plant_time_s if view else None)
-                await self.historian.run_in_worker(save_state, cfg.state.path, state)
-        elif cfg.state.enabled and self.cycle % cfg.state.every_cycles == 0 and not busy:
-            save_state(cfg.state.path, capture_state(self.core, t_s, self.heartbeat))
+        await self._record(t_s, view, result, healthy, link_up, wrote, wrote_coils, overrun, start_lag_s, stages,
+                           events, busy)
         stages["record"] = time.perf_counter() - c4
         self._last_record_ms = stages["record"] * 1e3
         total = time.perf_counter() - c0
@@ -485,6 +486,30 @@ class ControlCycle:
                 await asyncio.wait_for(self.dispatch.publish(latest), timeout=self.cfg.cycle.publish_budget_s * 5)
         except Exception:  # the operators' server must never stop the control cycle
             log.exception("dispatch publish failed")
+
+    async def _record(self, t_s, view, result, healthy, link_up, wrote, wrote_coils, overrun, start_lag_s, stages,
+                      events, busy) -> None:
+        """Historian row and warm-restart state; a failing disk is an alarm, never the end of the cycle."""
+        cfg = self.cfg
+        save = cfg.state.enabled and self.cycle % cfg.state.every_cycles == 0 and not busy
+        try:
+            if self.historian is not None:
+                row = self._row(t_s, view, result, healthy, link_up, wrote, wrote_coils, overrun, start_lag_s,
+                                stages, events)
+                await self.historian.record(row)
+                self.metrics.historian_rows = self.historian.rows
+            if save:
+                state = capture_state(self.core, t_s, self.heartbeat, view.plant_time_s if view else None)
+                if self.historian is not None:
+                    await self.historian.run_in_worker(save_state, cfg.state.path, state)
+                else:
+                    save_state(cfg.state.path, state)
+        except Exception as exc:  # disk full, file removed...: control goes on, the failure is logged
+            if "record" not in self._alarms:
+                log.exception("recording the cycle failed")
+            self._alarms["record"] = f"recording failed: {exc}"
+        else:
+            self._alarms.pop("record", None)
 
     def _validation_alarms(self, result: CycleResult, t_s: float, events: list[Event]) -> None:
         for tag, why in result.bad.items():

@@ -29,6 +29,7 @@ import logging
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from datetime import UTC, datetime, timedelta
 from typing import Any
 from urllib.parse import urlparse
@@ -115,7 +116,8 @@ class DispatchServer:
         self.users = UserStore(config.security.users_file, config.security.max_failed_logins,
                                config.security.lockout_s)
         self.trust = ClientTrust(config.security.trusted_dir, config.security.crl_dir, config.security.rejected_dir)
-        self.commands = DispatchCommands(handle, config.commands, self._record)
+        self._audit_listeners: list = []
+        self.commands = DispatchCommands(handle, config.commands, self._record_own)
         self.evaluator = AlarmEvaluator(plant, config.alarms)
         self.book = AlarmBook(list(self.evaluator.defs))
         self.events: AlarmEvents | None = None
@@ -126,6 +128,21 @@ class DispatchServer:
 
     def _record(self, rec: AuditRecord) -> None:
         self.audit.append(rec)
+
+    def _record_own(self, rec: AuditRecord) -> None:
+        """A request decided here, not by the handle (role, type, state, rate checks, acknowledgements)."""
+        self.audit.append(rec)
+        for fn in list(self._audit_listeners):
+            try:
+                fn(rec)
+            except Exception:  # a listener must never break a client's request
+                log.exception("dispatch audit listener failed")
+
+    def add_audit_listener(self, fn) -> Callable[[], None]:
+        """Records of the requests the dispatch server refused or accepted itself (the handle's own
+        records reach the handle's audit listeners); returns the unsubscribe callable."""
+        self._audit_listeners.append(fn)
+        return lambda: self._audit_listeners.remove(fn) if fn in self._audit_listeners else None
 
     # Life cycle ----------------------------------------------------------------
     async def start(self) -> str:
@@ -144,6 +161,30 @@ class DispatchServer:
             self.history = PrunedHistorySQLite(cfg.history.database, cfg.history.prune_interval_s)
             iserver.history_manager.set_storage(self.history)
         await server.init()
+        started = False
+        try:
+            await self._configure(server)
+            await server.start()
+            started = True
+            if server.bserver is not None and urlparse(cfg.endpoint).port == 0:
+                u = urlparse(cfg.endpoint)
+                self.endpoint_url = f"opc.tcp://{u.hostname}:{server.bserver.port}{u.path}"
+            await self._historize(server)
+        except BaseException:
+            self.server = None
+            if started:
+                await server.stop()
+            else:  # asyncua stops its internal server itself when start() fails, not before
+                await server.iserver.stop()
+            raise
+        self._unsubscribe_audit = self.handle.add_audit_listener(self._record)
+        log.info("dispatch OPC UA server on %s (%s), users file %s", self.endpoint_url,
+                 ", ".join(f"{p}/{m}" for p in sec.policies for m in sec.modes)
+                 + (", None" if sec.allow_none_endpoint else ""), sec.users_file)
+        return self.endpoint_url
+
+    async def _configure(self, server: Server) -> None:
+        cfg, sec = self.config, self.config.security
         server.set_endpoint(cfg.endpoint)
         server.set_server_name(cfg.server_name)
         server.product_uri = "urn:oilpipe"
@@ -174,21 +215,16 @@ class DispatchServer:
         self.commands.bind(server, self.space, self.book, self.events)
         self.server = server
         await self._publish_static()
-        await server.start()
-        if server.bserver is not None and urlparse(cfg.endpoint).port == 0:
-            u = urlparse(cfg.endpoint)
-            self.endpoint_url = f"opc.tcp://{u.hostname}:{server.bserver.port}{u.path}"
+
+    async def _historize(self, server: Server) -> None:
+        cfg = self.config
+        assert self.space is not None
         if cfg.history.enabled:
             period = timedelta(hours=cfg.history.retention_h)
             for path in cfg.history.variables:
                 if path not in self.space.nodes:
                     raise ValueError(f"history.variables: no variable Pipeline/{path}")
                 await server.historize_node_data_change(server.get_node(self.space.id(path)), period=period)
-        self._unsubscribe_audit = self.handle.add_audit_listener(self._record)
-        log.info("dispatch OPC UA server on %s (%s), users file %s", self.endpoint_url,
-                 ", ".join(f"{p}/{m}" for p in sec.policies for m in sec.modes)
-                 + (", None" if sec.allow_none_endpoint else ""), sec.users_file)
-        return self.endpoint_url
 
     async def stop(self) -> None:
         if self._unsubscribe_audit is not None:
@@ -245,7 +281,8 @@ class DispatchServer:
         pv, bad, d = res.pv, res.bad, res.diagnostics
 
         def measured(tag: str, value: float) -> tuple[Any, ua.StatusCode]:
-            return value, (STALE if tag in bad else GOOD)
+            # With the link down the service publishes its last result again: nothing in it is fresh.
+            return value, (STALE if tag in bad or not self._link_ok else GOOD)
 
         def diag(key: str) -> Any:
             v = d.get(key)

@@ -209,6 +209,48 @@ class DispatchSession(InternalSession):
         self._user()
         return await super().create_monitored_items(params)
 
+    async def modify_monitored_items(self, params):
+        self._user()
+        return await super().modify_monitored_items(params)
+
+    async def delete_monitored_items(self, params):
+        self._user()
+        return await super().delete_monitored_items(params)
+
+    async def set_monitoring_mode(self, params):
+        self._user()
+        return await super().set_monitoring_mode(params)
+
+    async def set_publishing_mode(self, params):
+        self._user()
+        return await super().set_publishing_mode(params)
+
+    async def delete_subscriptions(self, ids):
+        if self.state == SessionState.Closed:  # asyncua's own clean-up of a closing session
+            return await super().delete_subscriptions(ids)
+        self._user()
+        return await super().delete_subscriptions(ids)
+
+    async def transfer_subscriptions(self, params, callback):
+        self._user()
+        return await super().transfer_subscriptions(params, callback)
+
+    def modify_subscription(self, params):
+        self._user()
+        return super().modify_subscription(params)
+
+    def publish(self, acks=None):
+        self._user()
+        return super().publish(acks)
+
+    def republish(self, params):
+        self._user()
+        return super().republish(params)
+
+    async def register_nodes(self, nodes):
+        self._user()
+        return await super().register_nodes(nodes)
+
     # Changing ------------------------------------------------------------------
     async def write(self, params: ua.WriteParameters) -> list[ua.StatusCode]:
         user = self._user()

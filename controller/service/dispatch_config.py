@@ -114,7 +114,8 @@ class LimitsConfig(Frozen):
 
 
 class DispatchConfig(Frozen):
-    enabled: bool = True
+    """Whether the server runs at all is the service's ``[dispatch] enabled`` (``config/service.toml``)."""
+
     endpoint: str = Field(
         "opc.tcp://0.0.0.0:4840/oilpipe/controller", pattern=r"^opc\.tcp://[^/:]+:\d+(/.*)?$"
     )

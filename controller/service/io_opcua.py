@@ -81,7 +81,7 @@ class OpcuaDriver:
             ns = await asyncio.wait_for(
                 client.get_namespace_index(self.codec.table.opcua.namespace_uri), timeout=self.timeout_s * 2
             )
-        except (TimeoutError, OSError, ua.UaError, ValueError, asyncio.CancelledError) as exc:
+        except Exception as exc:  # refused, timed out, wrong server, no such namespace: not connected
             await self._disconnect(client)
             raise LinkError("connection", f"connect to {self.endpoint}: {exc or type(exc).__name__}") from None
         self._nodes = {t.name: ua.NodeId(t.opcua, ns) for t in self.codec.table.tags}
@@ -114,8 +114,8 @@ class OpcuaDriver:
             raise LinkError("timeout", f"{what}: no answer within {self.timeout_s * 2:.2f} s") from None
         except (OSError, ConnectionError) as exc:
             raise LinkError("connection", f"{what}: {exc}") from None
-        except ua.UaError as exc:
-            raise LinkError("protocol", f"{what}: {exc}") from None
+        except Exception as exc:  # asyncua raises many kinds (status codes, closed session): all a failed read
+            raise LinkError("protocol", f"{what}: {type(exc).__name__}: {exc}") from None
 
     async def read_inputs(self) -> dict[str, Reading]:
         dvs = await self._read(self._inputs, "read inputs")
@@ -164,8 +164,8 @@ class OpcuaDriver:
             raise LinkError("timeout", f"write: no answer within {bound:.2f} s") from None
         except (OSError, ConnectionError) as exc:
             raise LinkError("connection", f"write: {exc}") from None
-        except ua.UaError as exc:
-            raise LinkError("protocol", f"write: {exc}") from None
+        except Exception as exc:  # as in _read: any asyncua failure is a failed write
+            raise LinkError("protocol", f"write: {type(exc).__name__}: {exc}") from None
         bad = [(t.name, c.name) for t, c in zip(tags, codes, strict=True) if not c.is_good()]
         if bad:
             raise LinkError("refused", f"write refused: {bad}")

@@ -120,6 +120,7 @@ class ControllerService:
         self.cycle: ControlCycle | None = None
         self.stop_requested = asyncio.Event()
         self._unsubscribe_audit = self.handle.add_audit_listener(self._on_audit)
+        self._unsubscribe_dispatch_audit = None
 
     def _driver(self):
         cfg = self.config
@@ -221,12 +222,25 @@ class ControllerService:
             self.cycle.add_event(e)
 
     async def start_dispatch(self) -> None:
-        self.dispatch = load_dispatch(self.handle, self.plant_config, self.config)
-        if self.dispatch is not None:
-            await self.dispatch.start()
+        """Start the operators' server; if it cannot start, control goes on without it (alarm logged)."""
+        try:
+            dispatch = load_dispatch(self.handle, self.plant_config, self.config)
+            if dispatch is None:
+                return
+            await dispatch.start()
+        except Exception as exc:  # the operators' server must never keep the plant uncontrolled
+            log.exception("dispatch server did not start; the controller runs without it")
             if self.cycle is not None:
-                self.cycle.dispatch = self.dispatch
-            log.info("dispatch server started")
+                self.cycle.add_event(Event("alarm", f"dispatch server did not start: {exc}", None,
+                                           data={"alarm": "dispatch"}))
+            return
+        self.dispatch = dispatch
+        add = getattr(dispatch, "add_audit_listener", None)
+        if callable(add):  # its own refusals (role, rate) reach the event log too
+            self._unsubscribe_dispatch_audit = add(self._on_audit)
+        if self.cycle is not None:
+            self.cycle.dispatch = dispatch
+        log.info("dispatch server started")
 
     def _finished(self) -> bool:
         cfg = self.config
@@ -287,6 +301,8 @@ class ControllerService:
         if self.historian is not None:
             await self.historian.close()
         self._unsubscribe_audit()
+        if self._unsubscribe_dispatch_audit is not None:
+            self._unsubscribe_dispatch_audit()
 
     async def serve(self) -> int:
         loop = asyncio.get_running_loop()

@@ -1,0 +1,808 @@
+"""The MPC on the wave design model: for a plant whose flow meter sees the stations through pressure waves.
+
+``WaveMpc`` is the ``OperatingController`` that ``AdaptiveMpc`` becomes when
+``[adaptive.wave] enabled = true``. It keeps the structure of the lumped
+design (Kalman filter with a disturbance state, steady-state target,
+constrained QP, fallback ladder, safety clamp) and replaces the model:
+
+- **estimation**: a Kalman filter on the state of
+  :class:`controller.mpc.wave_model.WaveModel` (node pressures and flows of
+  the design grid, and g_d, a uniform extra friction gradient as the
+  offset-free disturbance), updated with the metered flow. The filter knows
+  that what the stations did in the last 84 s (NPS-2) and 168 s (NPS-1) has
+  not reached the meter yet, and that a friction change (the viscosity
+  jump) shows at the meter at once and keeps growing for a wave time.
+  A two-sided CUSUM on the innovation re-opens the covariance of g_d when a
+  real step arrives (as in the lumped design).
+- **prediction**: free response and step responses of the same model over
+  H_p cycles (beyond the longest wave delay), for the meter flow and for
+  every node pressure, so the pressure limits in the QP are the wave
+  model's pressures at each predicted instant (NPS-2's suction, the
+  discharges, the line minimum), not the rigid-column map.
+- **target**: the lumped steady-state target (``controller.mpc.target``),
+  whose static gains are the wave model's (the steady state of the wave
+  model is the linearised steady balance).
+
+Start-up and other modes: while a station is off, or the flow is more than
+``steady_init_band`` from the setpoint, the linear model at the operating
+point does not apply; the filter is then restarted every cycle at the
+steady state that matches the measured speeds and flow, and runs from
+there once the line is near its operating point.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+
+from controller.base import ControlOutput, ProcessValues
+from controller.mpc.design_model import BAR, PressureMap, PressureRow, linearise_exact
+from controller.mpc.kalman import InnovationMonitor
+from controller.mpc.ladder import FallbackLadder
+from controller.mpc.qp import (
+    Prediction,
+    RiseLinearisation,
+    assemble,
+    move_bounds,
+    move_cost,
+    output_cost,
+    soft_rows,
+    solve_qp,
+    speed_bound_rows,
+    split_cost,
+)
+from controller.mpc.settings import AdaptiveMpcSettings
+from controller.mpc.target import SteadyTarget, steady_target
+from controller.mpc.wave_model import WaveModel
+from controller.safety import SpeedLimits, clamp_speeds
+from oilpipe.config import PlantConfig
+from oilpipe.hydraulics.line import Line
+from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
+
+__all__ = ["WaveKalman", "WaveMpc", "WaveSolution"]
+
+Array = NDArray[np.float64]
+
+
+class WaveKalman:
+    """Kalman filter on the wave model's state (plus measurement biases), sparse time update.
+
+    z = [x (wave model: node pressures, node flows, g_d), b (one bias per pressure channel)],
+    z(k+1) = F z + G_old dn_old + G_new dn_new + w, y = C z + v. Internally the
+    node pressures are carried in bar (the covariance then spans a few decades,
+    not twenty); ``x`` is in the model's units. The measurement update takes
+    any subset of the outputs (a channel the validation flagged is left out)
+    and keeps the covariance in Joseph form.
+    """
+
+    def __init__(self, model: WaveModel, C: Array, R: Array, Q_diag: Array, z0: Array, P0: Array):
+        self.model = model
+        ns, n = model.n_states, model.n_nodes
+        self.n_bias = C.shape[0] - 1
+        nz = ns + self.n_bias
+        self.n = nz
+        d = np.ones(nz)
+        d[:n] = BAR  # node pressures in bar inside the filter
+        self._d = d
+        F = np.eye(nz)
+        F[:ns, :ns] = model.F
+        Fs = F * (1.0 / d)[:, None] * d[None, :]
+        self.F = sparse.csr_matrix(np.where(np.abs(Fs) > 1e-15, Fs, 0.0))
+        self.G_old = np.zeros((nz, model.n_inputs))
+        self.G_new = np.zeros((nz, model.n_inputs))
+        self.G_old[:ns] = model.G_old
+        self.G_new[:ns] = model.G_new
+        self.G_old /= d[:, None]
+        self.G_new /= d[:, None]
+        self.C = np.asarray(C, dtype=float) * d[None, :]
+        self.R = np.asarray(R, dtype=float)
+        self.Q_diag = np.asarray(Q_diag, dtype=float) / d**2
+        self.z = np.asarray(z0, dtype=float) / d
+        self.P = np.asarray(P0, dtype=float) / np.outer(d, d)
+
+    @property
+    def x(self) -> Array:
+        """Wave-model state in the model's units (pressures in Pa)."""
+        return (self.z * self._d)[: self.model.n_states]
+
+    def set_x(self, x: Array) -> None:
+        ns = self.model.n_states
+        self.z[:ns] = np.asarray(x, dtype=float) / self._d[:ns]
+
+    @property
+    def g_variance(self) -> float:
+        i = self.model.n_states - 1
+        return float(self.P[i, i])
+
+    def raise_g_variance(self, v: float) -> None:
+        i = self.model.n_states - 1
+        self.P[i, i] = max(self.P[i, i], v)
+
+    def predict(self, dn_old: Array, dn_new: Array) -> None:
+        self.z = self.F @ self.z + self.G_old @ dn_old + self.G_new @ dn_new
+        FP = self.F @ self.P
+        self.P = (self.F @ FP.T).T
+        self.P = 0.5 * (self.P + self.P.T)
+        self.P[np.diag_indices_from(self.P)] += self.Q_diag
+
+    def innovation(self, y: Array, use: Array) -> tuple[Array, Array]:
+        C = self.C[use]
+        e = np.asarray(y, dtype=float)[use] - C @ self.z
+        S = C @ self.P @ C.T + np.diag(self.R[use])
+        return e, S
+
+    def update(self, y: Array, use: Array) -> float:
+        """Measurement update with the outputs selected by the boolean mask ``use``.
+
+        Returns the update of g_d normalised by its standard deviation under
+        the model (k_g e / sqrt(k_g S k_g^T), N(0, 1) while nothing changes):
+        every channel's evidence for a friction change, combined as the
+        filter weighs it, for the jump test.
+        """
+        if not np.any(use):
+            return 0.0
+        C = self.C[use]
+        e, S = self.innovation(y, use)
+        PC = self.P @ C.T
+        K = np.linalg.solve(S, PC.T).T
+        kg = K[self.model.n_states - 1]
+        sd = math.sqrt(max(float(kg @ S @ kg), 1e-300))
+        self.z = self.z + K @ e
+        A = self.P - K @ (C @ self.P)
+        self.P = A - (A @ C.T) @ K.T + K @ np.diag(self.R[use]) @ K.T
+        self.P = 0.5 * (self.P + self.P.T)
+        return float(kg @ e) / sd
+
+
+@dataclass
+class _Rows:
+    """One QP pressure row on the wave model: node weights, reference value, limits."""
+
+    row: PressureRow
+    weights: Array
+    """Pressure deviation = weights . node pressures (a difference for a station dP). [-]"""
+    ref_bar: float
+    """Absolute value at the operating point. [bar]"""
+
+
+@dataclass(frozen=True)
+class WaveSolution:
+    ok: bool
+    speeds: tuple[float, ...]
+    plan: Array
+    status: str
+    slack: dict[str, float]
+    solve_ms: float
+    n_rows: int
+    predicted_flow_m3_s: Array
+
+    @property
+    def slack_max(self) -> float:
+        return max(self.slack.values(), default=0.0)
+
+
+class WaveMpc:
+    """Adaptive MPC with the wave design model, implementing ``OperatingController``.
+
+    Parameters
+    ----------
+    plant_config : PlantConfig
+        Design knowledge: geometry, wave speed, pump curves, limits, meter position, nominal viscosity.
+    settings : AdaptiveMpcSettings
+        ``wave`` holds this design's own tuning; ``kalman`` (meter noise, gates, CUSUM),
+        ``mpc`` (margins, target, solver) and ``ladder`` are shared with the lumped design.
+    cycle_s : float
+        Control cycle. [s]
+    """
+
+    name = "mpc"
+
+    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
+        if len(plant_config.pipeline.stations) != 2:
+            raise ValueError("WaveMpc is designed for a line with two stations")
+        self.config = plant_config
+        self.settings = settings
+        self.ws = settings.wave
+        self.cycle_s = float(cycle_s)
+        self.line = Line.from_config(plant_config)
+        self.limits = SpeedLimits(plant_config, cycle_s)
+        ms = settings.mpc
+        self.pmap = PressureMap(self.line, ms.pressure_margin_bar, ms.suction_margin_bar)
+        self._nu_nominal = plant_config.pipeline.viscosity_m2_s
+        self._speed_min = np.array(self.limits.speed_min)
+        self._speed_max = np.array(self.limits.speed_max)
+        self._step_bar = plant_config.limits.pressure_rate_max_bar_s * cycle_s * ms.pressure_rate_share
+        lad = settings.ladder
+        self.ladder = FallbackLadder(lad.hold_cycles, lad.estimator_fault_hold_cycles, self._speed_min,
+                                     self._speed_max, self.limits.rate_per_cycle)
+        ks = settings.kalman
+        self.monitor = InnovationMonitor(ks.nis_window, ks.nis_window_probability)
+        self.model: WaveModel | None = None
+        self.kf: WaveKalman | None = None
+        self.last_diagnostics: dict[str, float | str | bool] = {}
+        self.last_solution: WaveSolution | None = None
+        self.last_target: SteadyTarget | None = None
+        self._live = False
+        self._t_last: float | None = None
+        self._speeds_last: tuple[float, ...] | None = None
+        self._nu_hat = self._nu_nominal
+        self._cusum_hi = self._cusum_lo = 0.0
+        self._jumps = 0
+        self._bias: dict[str, float] = {}
+        self._rows_cache: dict[str, _Rows] = {}
+        self._range_cache: dict[int, tuple[float, float] | None] = {}
+        self._ref_cache: tuple[float, float, tuple[float, ...]] | None = None
+        self._unreachable = False
+        self._unreachable_count = 0
+        self._fault_cycles = 0
+        self._commanding = False
+        self._setpoint_frame: float | None = None
+        self._relin = ""
+        self._y_filtered: float | None = None
+        self._y_count = 0
+
+    # ------------------------------------------------------------------ protocol
+    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
+        t0 = time.perf_counter()
+        if not self._commanding:
+            self.ladder.reset()
+            self.ladder.record_safe(applied)
+        self._commanding = True
+        obs = self._observe(pv, setpoint_m3_s, applied)
+        fault = self._estimator_fault()
+        sol: WaveSolution | None = None
+        target: SteadyTarget | None = None
+        if not all(pv.running):
+            lad = self.ladder.handover(applied)
+        elif fault:
+            lad = self.ladder.failure(applied, estimator_fault=True)
+        else:
+            speeds = np.asarray(obs["speeds"], dtype=float)
+            lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
+            target = self._target(setpoint_m3_s, lin)
+            sol = self._solve(speeds, np.asarray(applied, dtype=float), target)
+            self.last_solution = sol
+            lad = self.ladder.success(sol.plan, applied) if sol.ok else self.ladder.failure(applied)
+        out = clamp_speeds(lad.speeds, applied, self.limits, running=pv.running)
+        if lad.rung < 2:
+            self.ladder.record_safe(out)
+        if lad.rung == 3:
+            status = "handover_pid"
+        elif fault:
+            status = "estimator_fault"
+        elif lad.rung > 0:
+            status = "qp_failed"
+        elif self._unreachable:
+            status = "setpoint_unreachable"
+        else:
+            status = "ok"
+        diag = self._diagnostics(obs, sol, target, lad.rung)
+        diag["cycle_compute_ms"] = (time.perf_counter() - t0) * 1e3
+        self.last_diagnostics = diag
+        return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
+
+    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
+        self._commanding = False
+        self.ladder.reset()
+        self.last_solution = None
+        obs = self._observe(pv, setpoint_m3_s, applied)
+        self._estimator_fault()
+        self.last_diagnostics = self._diagnostics(obs, None, None, 0)
+
+    # ------------------------------------------------------------------ model
+    def _feasible_range(self, nu: float) -> tuple[float, float] | None:
+        key = round(math.log(nu) / math.log(1.01))
+        if key not in self._range_cache:
+            try:
+                self._range_cache[key] = feasible_flow_range(self.line, nu, self.settings.mpc.suction_margin_bar)
+            except ValueError:
+                self._range_cache[key] = None
+        return self._range_cache[key]
+
+    def _operating_point(self, setpoint: float, nu: float) -> tuple[float, tuple[float, ...]]:
+        rng = self._feasible_range(nu)
+        q = setpoint if rng is None else min(max(setpoint, rng[0]), rng[1])
+        sp = steady_point_for_flow(self.line, q, nu, "centre", self.settings.mpc.suction_margin_bar)
+        return q, sp.speeds
+
+    def _build_model(self, setpoint: float, nu: float) -> None:
+        """A new wave model at the operating point of a setpoint, the state carried over in absolute terms."""
+        q0, n0 = self._operating_point(setpoint, nu)
+        old, old_ref = self.model, (self._ref_p, self._ref_q, self._ref_g) if self.model is not None else None
+        m = WaveModel(self.line, q0, n0, nu, self.cycle_s, self.ws.substeps)
+        self.model = m
+        self.lumped = linearise_exact(self.line, q0, n0, nu, self.cycle_s, "ramp", steady=True)
+        self._ref_p, self._ref_q, self._ref_g = self._reference(m)
+        self._g_nominal = self.line.friction_gradient_pa_m(q0, self._nu_nominal)
+        self._n0 = np.asarray(n0, dtype=float)
+        self._setpoint_frame = setpoint
+        self._nu_lin = nu
+        self._rows_cache.clear()
+        self._prepare_prediction()
+        self._channels = self._pressure_channels(m)
+        if old is not None and self.kf is not None and old_ref is not None and self._live:
+            # Same absolute pressures and flows at every node (both grids are the same for one config),
+            # and the same total friction gradient at the present mean flow; biases and covariance kept.
+            n = m.n_nodes
+            x = self.kf.x
+            p_abs = old_ref[0] + x[:n]
+            q_abs = old_ref[1] + x[n:2 * n]
+            q_bar = float(np.mean(q_abs))
+            g_total = old_ref[2] + old.friction_slope * (q_bar - old.flow_m3_s) + float(x[-1])
+            g_new = g_total - self._ref_g - m.friction_slope * (q_bar - m.flow_m3_s)
+            z0 = np.concatenate([p_abs - self._ref_p, q_abs - self._ref_q, [g_new], self.kf.z[m.n_states:]])
+            self.kf = self._new_filter(m, z0, self.kf.P * np.outer(self.kf._d, self.kf._d))
+        else:
+            self.kf = None
+            self._live = False
+
+    def _pressure_channels(self, m: WaveModel) -> list[tuple[str, Array]]:
+        """Pressure transmitters the filter reads: (tag, output row of the wave state in Pa)."""
+        if not self.ws.pressure_measurements:
+            return []
+        st = self.config.pipeline.stations
+        n1, n2 = (s_.name.lower() for s_ in st)
+        out = [(f"{n1}_discharge_pressure_bar", m.discharge_row(0)),
+               (f"{n2}_suction_pressure_bar", m.suction_row(1)),
+               (f"{n2}_discharge_pressure_bar", m.discharge_row(1))]
+        for km in self.config.pipeline.route_points_km:
+            out.append((f"route_{km:g}km_pressure_bar".replace(".", "p"), m.pressure_row(km)))
+        return out
+
+    def _new_filter(self, m: WaveModel, z0: Array, P0: Array) -> WaveKalman:
+        ws, ks = self.ws, self.settings.kalman
+        ns, nb = m.n_states, len(self._channels)
+        C = np.zeros((1 + nb, ns + nb))
+        C[0, :ns] = m.meter_row
+        for j, (_, row) in enumerate(self._channels):
+            C[1 + j, :ns] = row / BAR
+            C[1 + j, ns + j] = 1.0
+        R = np.concatenate([[ks.measurement_noise], np.full(nb, ws.pressure_noise_bar**2)])
+        Q = np.zeros(ns + nb)
+        Q[m.n_nodes:2 * m.n_nodes] = ws.process_noise_flow
+        Q[ns - 1] = ws.process_noise_friction
+        Q[ns:] = ws.pressure_bias_noise_bar**2
+        return WaveKalman(m, C, R, Q, z0, P0)
+
+    def _measurement(self, pv: ProcessValues, y_flow: float | None) -> tuple[Array, Array]:
+        """Deviations of the meter [m^3/s] and the pressure channels [bar] from the operating point, and a mask."""
+        m = self.model
+        st = self.config.pipeline.stations
+        n1, n2 = (s_.name.lower() for s_ in st)
+        values = {
+            f"{n1}_discharge_pressure_bar": pv.discharge_bar[0],
+            f"{n2}_suction_pressure_bar": pv.suction_bar[1],
+            f"{n2}_discharge_pressure_bar": pv.discharge_bar[1],
+        }
+        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
+            values[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        y = np.zeros(1 + len(self._channels))
+        use = np.zeros(y.size, dtype=bool)
+        if y_flow is not None:
+            y[0] = y_flow - m.flow_m3_s
+            use[0] = True
+        n = m.n_nodes
+        for j, (tag, row) in enumerate(self._channels):
+            v = values.get(tag)
+            if v is None or tag in pv.bad or not math.isfinite(v):
+                continue
+            y[1 + j] = v - float(row[:n] @ self._ref_p) / BAR
+            use[1 + j] = True
+        return y, use
+
+    def _reference(self, m: WaveModel) -> tuple[Array, Array, float]:
+        """Absolute steady pressures [Pa] and flows at the design nodes, and G(Q0) [Pa/m], of the operating point."""
+        line, p = self.line, self.line.pipeline
+        g = m.grid
+        G0 = line.friction_gradient_pa_m(m.flow_m3_s, m.viscosity_m2_s)
+        x = g.x_m
+        z = np.asarray(p.elevation_m(x), dtype=float)
+        zL = float(p.elevation_m(np.array([p.length_m]))[0])
+        pressure = p.tank_pressure_bar * BAR + G0 * (p.length_m - x) + line.rho_g * (zL - z)
+        rises = line.station_rises_pa(m.speeds, m.flow_m3_s)
+        for k in range(len(p.stations) - 1, -1, -1):
+            pressure[: g.section_start[k]] -= rises[k]
+        return pressure, np.full(g.n_nodes, m.flow_m3_s), float(G0)
+
+    def _prepare_prediction(self) -> None:
+        """Step responses of the meter and every node pressure, and the move matrices (time-invariant)."""
+        m = self.model
+        hp, hu, n_u = self.ws.prediction_horizon, self.ws.control_horizon, m.n_inputs
+        n = m.n_nodes
+        rows = np.vstack([m.meter_row[None, :], np.eye(n, m.n_states)])
+        S = m.step_responses(rows, hp)  # (hp, 1 + n, n_u)
+        nz = n_u * hu
+        Phi = np.zeros((hp, 1 + n, nz))
+        for j in range(hu):
+            # A move at cycle k+j ramps the speed from k+j to k+j+1: its effect at k+i is S[i - j - 1].
+            Phi[j:, :, j * n_u:(j + 1) * n_u] = S[: hp - j]
+        self._Phi_y = Phi[:, 0, :]
+        self._Phi_p = Phi[:, 1:, :]
+        self._Fs = sparse.csr_matrix(np.where(np.abs(m.F) > 1e-15, m.F, 0.0))
+        self._G_sum = m.G_old + m.G_new
+        M = np.zeros((hp + 1, n_u, nz))
+        for i in range(1, hp + 1):
+            for j in range(min(i, hu)):
+                M[i, :, j * n_u:(j + 1) * n_u] = np.eye(n_u)
+        self._M = M
+        stride = self.ws.constraint_stride
+        self._instants = np.array([i for i in range(hp) if i < 5 or (i + 1) % stride == 0])
+
+    def _wave_rows(self, rows: list[PressureRow]) -> list[_Rows]:
+        m = self.model
+        g = m.grid
+        n = m.n_nodes
+        rises = np.array(self.line.station_rises_pa(m.speeds, m.flow_m3_s)) / BAR
+        out = []
+        n1, n2 = (st.name.lower() for st in self.config.pipeline.stations)
+        for r in rows:
+            hit = self._rows_cache.get(r.name)
+            if hit is None:
+                w = np.zeros(n)
+                if r.name == f"{n1}_discharge" or r.name == f"{n1}_dp":
+                    w[g.section_start[0]] = 1.0
+                elif r.name == f"{n2}_suction":
+                    w[g.section_end[0]] = 1.0
+                elif r.name == f"{n2}_discharge":
+                    w[g.section_start[1]] = 1.0
+                elif r.name == f"{n2}_dp":
+                    w[g.section_start[1]] = 1.0
+                    w[g.section_end[0]] = -1.0
+                else:
+                    w = m.pressure_row(float(r.x_km))[:n]
+                hit = _Rows(r, w, float(r.value_bar(rises[0], rises[1])))
+                self._rows_cache[r.name] = hit
+            out.append(hit)
+        return out
+
+    # ------------------------------------------------------------------ observe
+    def _measured_speeds(self, pv: ProcessValues, applied) -> tuple[float, ...]:
+        out = []
+        for k, st in enumerate(self.config.pipeline.stations):
+            tag = f"{st.name.lower()}_speed"
+            v = pv.speeds[k]
+            out.append(float(applied[k]) if tag in pv.bad or not math.isfinite(v) else float(v))
+        return tuple(out)
+
+    def _flow_estimate(self) -> float:
+        if self.kf is None:
+            return self.model.flow_m3_s
+        return float(self.model.flow_m3_s + self.model.meter_row @ self.kf.x)
+
+    def _steady_start(self, speeds: tuple[float, ...], y: float | None) -> None:
+        """Filter from a steady state at the measured speeds, g_d fitted to the (low-passed) meter.
+
+        The prior is the steady line with an uncertain friction disturbance: the
+        covariance of the wave states is that of g_d mapped through the steady
+        state, so the first samples correct flows, pressures and g_d together.
+        """
+        m = self.model
+        dn = np.asarray(speeds) - self._n0
+        q_lin = m.flow_m3_s + float(m.static_gain @ dn)
+        # The prior of g_d: what the low-passed meter says once it has seen enough samples, else nothing
+        # (one noisy sample, 5 l/s, is a poor prior; the filter learns the rest from its innovations).
+        y = self._y_filtered if self._y_count >= self.ws.restart_min_samples else None
+        g_d = 0.0 if y is None else (y - q_lin) / m.disturbance_gain
+        x0 = m.steady_state(dn, g_d)
+        v = m.steady_state(np.zeros(m.n_inputs), 1.0)
+        nb = len(self._channels)
+        P0 = np.zeros((m.n_states + nb, m.n_states + nb))
+        P0[: m.n_states, : m.n_states] = self.ws.initial_friction_variance * np.outer(v, v)
+        P0[m.n_states:, m.n_states:] = np.eye(nb) * self.ws.pressure_bias_initial_bar**2
+        self.kf = self._new_filter(m, np.concatenate([x0, np.zeros(nb)]), P0)
+        self.monitor.reset()
+        self._cusum_hi = self._cusum_lo = 0.0
+
+    def _observe(self, pv: ProcessValues, setpoint: float, applied) -> dict:
+        ks = self.settings.kalman
+        speeds = self._measured_speeds(pv, applied)
+        flow_ok = pv.flow_ok and math.isfinite(pv.flow_m3_s)
+        y = float(pv.flow_m3_s) if flow_ok else None
+        self._relin = ""
+        if y is not None:
+            # A low-pass of the meter for the steady restarts: one noisy sample is a poor prior for g_d.
+            a = min(self.cycle_s / self.ws.restart_flow_filter_s, 1.0)
+            self._y_filtered = y if self._y_filtered is None else self._y_filtered + a * (y - self._y_filtered)
+            self._y_count += 1
+        if self.model is None or self._setpoint_frame is None or abs(setpoint - self._setpoint_frame) > 1e-9:
+            self._relin = "init" if self.model is None else "setpoint"
+            self._build_model(setpoint, self._nu_hat)
+        band = self.ws.steady_init_band * max(setpoint, 1e-3)
+        all_on = all(pv.running) and all(s > 0.0 for s in speeds)
+        near = y is not None and abs(y - setpoint) <= band
+        cycles = 1
+        if self._t_last is not None:
+            cycles = max(int(round((pv.t_s - self._t_last) / self.cycle_s)), 0)
+        nis, updated, outlier = math.nan, False, False
+        if not all_on or (not self._live and not near) or cycles > self.ws.prediction_horizon:
+            # Outside the model's range: restart steady at the meter every cycle.
+            self._steady_start(speeds, y)
+            self._live = all_on and near
+        elif not self._live:
+            self._steady_start(speeds, y)
+            self._live = True
+        else:
+            s0 = np.asarray(self._speeds_last, dtype=float) - self._n0
+            s1 = np.asarray(speeds, dtype=float) - self._n0
+            for j in range(cycles):
+                self.kf.predict(s0 + (s1 - s0) * j / cycles, s0 + (s1 - s0) * (j + 1) / cycles)
+            if cycles > 0:
+                yv, use = self._measurement(pv, y)
+                e, S = self.kf.innovation(yv, use)
+                z2 = e * e / np.diag(S)  # per-channel normalised innovation squared
+                if use[0]:
+                    nis = float(z2[0])
+                    self.monitor.push(nis)
+                # One sample far outside its distribution is not learned from, channel by channel.
+                gate = np.ones(use.size, dtype=bool)
+                gate[use] = z2 <= ks.outlier_gate
+                outlier = bool(use[0] and not gate[0])
+                use &= gate
+                if np.any(use):
+                    zg = self.kf.update(yv, use)
+                    updated = bool(use[0])
+                    self._jump_test(zg)
+            if y is not None and abs(y - setpoint) > 3.0 * band:
+                self._live = False  # far off the operating point (a trip, a big upset): the model no longer holds
+        self._update_viscosity(updated)
+        self._update_bias(pv)
+        self._t_last, self._speeds_last = pv.t_s, speeds
+        return {"speeds": speeds, "kf_updated": updated, "nis": nis, "outlier": outlier}
+
+    def _jump_test(self, z: float) -> None:
+        ks = self.settings.kalman
+        if self.ws.jump_friction_variance == 0.0:
+            return
+        self._cusum_hi = max(0.0, self._cusum_hi + z - ks.jump_cusum_drift)
+        self._cusum_lo = max(0.0, self._cusum_lo - z - ks.jump_cusum_drift)
+        if max(self._cusum_hi, self._cusum_lo) > ks.jump_cusum_threshold:
+            self._cusum_hi = self._cusum_lo = 0.0
+            self.kf.raise_g_variance(self.ws.jump_friction_variance)
+            self._jumps += 1
+
+    def _update_viscosity(self, updated: bool) -> None:
+        """Viscosity whose friction at Q0 equals G(Q0) + g_d (low-pass); re-linearise when it moved."""
+        if not (self._live and updated):
+            return
+        m = self.model
+        target = self._ref_g + float(self.kf.x[-1])
+        nu = _viscosity_for_gradient(self.line, m.flow_m3_s, target, m.viscosity_m2_s)
+        if nu is None:
+            return
+        ms = self.settings.mpc
+        g = min(self.cycle_s / ms.viscosity_filter_s, 1.0)
+        self._nu_hat += g * (nu - self._nu_hat)
+        if abs(self._nu_hat / self._nu_lin - 1.0) > ms.relinearise_viscosity_change and not self.monitor.fault:
+            self._build_model(self._setpoint_frame, self._nu_hat)
+            self._relin = "viscosity"
+
+    def _node_pressures_now(self) -> Array:
+        return self._ref_p + (self.kf.x[: self.model.n_nodes] if self.kf is not None else 0.0)
+
+    def _update_bias(self, pv: ProcessValues) -> None:
+        gain = self.settings.mpc.pressure_bias_gain
+        if gain == 0.0 or not self._live:
+            return
+        lim = self.settings.mpc.pressure_bias_max_bar
+        st = self.config.pipeline.stations
+        measured = {
+            f"{st[0].name.lower()}_discharge_pressure_bar": pv.discharge_bar[0],
+            f"{st[1].name.lower()}_suction_pressure_bar": pv.suction_bar[1],
+            f"{st[1].name.lower()}_discharge_pressure_bar": pv.discharge_bar[1],
+        }
+        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
+            measured[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        p_now = self._node_pressures_now()
+        rows = [r for r in (*self.pmap.station_rows, *self.pmap.node_rows) if r.tag in measured]
+        for wr in self._wave_rows(rows):
+            r = wr.row
+            v = measured[r.tag]
+            if r.tag in pv.bad or not math.isfinite(v):
+                continue
+            model_bar = float(wr.weights @ p_now) / BAR
+            err = v - model_bar
+            b = self._bias.get(r.name, 0.0)
+            self._bias[r.name] = min(max(b + gain * (err - b), -lim), lim)
+
+    def _estimator_fault(self) -> bool:
+        f = self.settings.kalman.viscosity_plausible_factor
+        implausible = not (self._nu_nominal / f <= self._nu_hat <= self._nu_nominal * f)
+        fault = self.monitor.fault or implausible
+        self._fault_cycles = self._fault_cycles + 1 if fault else 0
+        if self._fault_cycles >= self.settings.kalman.fault_reinit_cycles:
+            self._live = False
+            self._nu_hat = self._nu_lin
+            self.monitor.reset()
+            self._fault_cycles = 0
+        return fault
+
+    # ------------------------------------------------------------------ target
+    def _reference_speeds(self, flow: float) -> tuple[float, ...]:
+        c = self._ref_cache
+        if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > 0.01:
+            sp = steady_point_for_flow(self.line, flow, self._nu_hat, "centre", self.settings.mpc.suction_margin_bar)
+            self._ref_cache = (flow, self._nu_hat, sp.speeds)
+        return self._ref_cache[2]
+
+    def _disturbance_flow(self) -> float:
+        """Steady metered-flow change the estimated friction disturbance causes at fixed speeds. [m^3/s]"""
+        return float(self.model.disturbance_gain * self.kf.x[-1])
+
+    def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
+        ms = self.settings.mpc
+        lm = self.lumped
+        d = self._disturbance_flow() * (1.0 - lm.a)  # the lumped target's d: q_off = d / (1 - a)
+        ref = self._reference_speeds(lm.flow_m3_s)
+        t = steady_target(lm, d, setpoint, ref, lin, self.pmap, self._speed_min, self._speed_max, self._bias,
+                          split_weight=ms.target_split_weight, flow_penalty=ms.target_flow_penalty,
+                          slack_penalty=ms.target_slack_penalty, slack_quadratic=ms.slack_quadratic,
+                          solver=ms.solver, tolerance=self.settings.ladder.solution_tolerance)
+        if not t.ok:
+            prev = self.last_target
+            t = prev if prev is not None and prev.ok else SteadyTarget(
+                False, t.status, lm.speeds, lm.flow_m3_s, lm.flow_m3_s - setpoint, math.nan, t.solve_ms)
+        else:
+            self.last_target = t
+        short = abs(t.flow_error_m3_s) > ms.unreachable_tolerance_m3_s
+        if short != self._unreachable:
+            self._unreachable_count += 1
+            if self._unreachable_count >= ms.unreachable_cycles:
+                self._unreachable, self._unreachable_count = short, 0
+        else:
+            self._unreachable_count = 0
+        return t
+
+    # ------------------------------------------------------------------ QP
+    def _free_response(self, speeds_now: Array, applied: Array) -> Array:
+        """States at k+1..k+H_p with the speeds held at ``applied`` (the drives ramp there over this cycle)."""
+        m = self.model
+        hp = self.ws.prediction_horizon
+        X = np.empty((hp, m.n_states))
+        x = self._Fs @ self.kf.x + m.G_old @ (speeds_now - self._n0) + m.G_new @ (applied - self._n0)
+        held = self._G_sum @ (applied - self._n0)
+        for i in range(hp):
+            X[i] = x
+            x = self._Fs @ x + held
+        return X
+
+    def _solve(self, speeds_now: Array, applied: Array, target: SteadyTarget) -> WaveSolution:
+        ws, ms = self.ws, self.settings.mpc
+        m = self.model
+        hp, hu, n_u = ws.prediction_horizon, ws.control_horizon, m.n_inputs
+        n = m.n_nodes
+        X = self._free_response(speeds_now, applied)
+        y_free = X @ m.meter_row
+        P_free = X[:, :n]
+        S_free = np.empty((hp + 1, n_u))
+        S_free[0] = speeds_now
+        S_free[1:] = applied
+        pred = Prediction(y_free, self._Phi_y, S_free, self._M, hp, hu)
+        lin = RiseLinearisation.at(self.line, speeds_now, self._flow_estimate())
+        spread = lin.gain_bar * self.limits.rate_per_cycle * hu + 3.0
+        rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
+        wrows = self._wave_rows(rows)
+        discharge = [w for w in wrows if w.row.name.endswith("_discharge")]
+        groups = sorted({w.row.group for w in wrows}) + [f"rate_{w.row.name}" for w in discharge]
+        n_moves = n_u * hu
+        nz = n_moves + len(groups)
+        cols = {g: n_moves + j for j, g in enumerate(groups)}
+        target_dq = target.flow_m3_s - m.flow_m3_s
+        costs = [
+            output_cost(pred, ws.output_weight, target_dq, nz),
+            move_cost(n_moves, ws.move_weight, nz),
+            split_cost(pred, ws.split_weight, target.speeds, lin.gain_bar, nz),
+        ]
+        cons = [speed_bound_rows(pred, self._speed_min, self._speed_max, self.limits.rate_per_cycle, nz)]
+        idx = self._instants
+        if wrows:
+            W = np.vstack([w.weights for w in wrows])  # (r, n)
+            ref = np.array([w.ref_bar + self._bias.get(w.row.name, 0.0) for w in wrows])
+            E = np.einsum("rn,hnz->hrz", W, self._Phi_p[idx]) / BAR  # (h, r, moves)
+            e = ref[None, :] + (P_free[idx] @ W.T) / BAR
+            lo = np.array([w.row.lower_bar for w in wrows])
+            hi = np.array([w.row.upper_bar for w in wrows])
+            h_ = idx.size
+            c = np.tile([cols[w.row.group] for w in wrows], h_)
+            cons.append(soft_rows(E.reshape(h_ * len(wrows), -1), e.reshape(-1), np.tile(lo, h_), np.tile(hi, h_),
+                                  c, nz))
+        if discharge:
+            W = np.vstack([w.weights for w in discharge])
+            p_now = self._node_pressures_now()
+            now = W @ p_now / BAR
+            E = np.einsum("rn,hnz->hrz", W, self._Phi_p) / BAR
+            e = (P_free @ W.T + (W @ self._ref_p)[None, :]) / BAR
+            E = np.concatenate([np.zeros((1, *E.shape[1:])), E])
+            e = np.concatenate([now[None, :], e])
+            dE = (E[1:] - E[:-1]).reshape(-1, n_moves)
+            de = (e[1:] - e[:-1]).reshape(-1)
+            # The rate limit binds where the moves act at once (the first instants) and where a wave
+            # arrives; the same instants as the pressure limits keep the QP small.
+            keep = np.zeros((hp, len(discharge)), dtype=bool)
+            keep[idx] = True
+            keep = keep.reshape(-1)
+            dE, de = dE[keep], de[keep]
+            lim = np.full(de.size, self._step_bar)
+            c = np.tile([cols[f"rate_{w.row.name}"] for w in discharge], idx.size)
+            cons.append(soft_rows(dE, de, -lim, lim, c, nz))
+        lb_u, ub_u = move_bounds(n_u, hu, self.limits.rate_per_cycle)
+        lb = np.concatenate([lb_u, np.zeros(len(groups))])
+        ub = np.concatenate([ub_u, np.full(len(groups), math.inf)])
+        data = assemble(costs, cons, lb, ub, n_moves, groups, ms.slack_penalty, ms.slack_quadratic)
+        res = solve_qp(data, ms.solver, self.settings.ladder.solution_tolerance)
+        if not res.ok:
+            return WaveSolution(False, tuple(applied), np.tile(applied, (hu, 1)), res.status, {}, res.solve_ms,
+                                data.G.shape[0], np.zeros(0))
+        du = res.x[:n_moves].reshape(hu, n_u)
+        plan = applied + np.cumsum(du, axis=0)
+        slack = {g: float(v) for g, v in zip(groups, res.x[n_moves:], strict=True)}
+        flow = m.flow_m3_s + y_free + self._Phi_y @ res.x[:n_moves]
+        return WaveSolution(True, tuple(float(v) for v in plan[0]), plan, "solved", slack, res.solve_ms,
+                            data.G.shape[0], flow)
+
+    # ------------------------------------------------------------------ report
+    def _diagnostics(self, obs: dict, sol: WaveSolution | None, target: SteadyTarget | None,
+                     rung: int) -> dict[str, float | str | bool]:
+        m = self.model
+        g_d = float(self.kf.x[-1]) if self.kf is not None else 0.0
+        nis = obs["nis"]
+        diag: dict[str, float | str | bool] = {
+            "flow_estimate_m3_s": self._flow_estimate(),
+            # Relative to the friction at the nominal viscosity: continuous across re-linearisations.
+            "disturbance_estimate_m3_s": float(m.disturbance_gain * (g_d + self._ref_g - self._g_nominal)),
+            "friction_disturbance_pa_m": g_d,
+            "a_hat": float(self.lumped.a),
+            "design_model": "wave",
+            "wave_delays_s": ",".join(f"{d:g}" for d in m.grid.delays_s),
+            "nis": float(nis) if math.isfinite(nis) else 0.0,
+            "nis_window_mean": float(self.monitor.mean),
+            "nis_window_bound": float(self.monitor.bound),
+            "kf_updated": bool(obs["kf_updated"]),
+            "kf_outlier": bool(obs["outlier"]),
+            "kf_live": bool(self._live),
+            "relinearised": self._relin,
+            "viscosity_estimate_m2_s": float(self._nu_hat),
+            "operating_point_m3_s": float(m.flow_m3_s),
+            "qp_status": "" if sol is None else sol.status,
+            "qp_solve_ms": 0.0 if sol is None else float(sol.solve_ms),
+            "qp_iterations": -1.0,
+            "qp_rows": 0.0 if sol is None else float(sol.n_rows),
+            "fallback_rung": float(rung),
+            "slack_max": 0.0 if sol is None or not sol.ok else float(sol.slack_max),
+            "setpoint_unreachable": bool(self._unreachable),
+            "detectable": True,
+            "estimator_fault": bool(self._fault_cycles > 0),
+            "disturbance_jumps": float(self._jumps),
+        }
+        if target is not None:
+            diag["target_flow_m3_s"] = float(target.flow_m3_s)
+            diag["target_speed_nps1"] = float(target.speeds[0])
+            diag["target_speed_nps2"] = float(target.speeds[1])
+            diag["target_status"] = target.status
+        if sol is not None and sol.ok:
+            for g, v in sol.slack.items():
+                diag[f"slack_{g}"] = float(v)
+        return diag
+
+
+def _viscosity_for_gradient(line: Line, flow_m3_s: float, gradient_pa_m: float, nu_guess: float) -> float | None:
+    """Viscosity at which the friction gradient at ``flow_m3_s`` equals ``gradient_pa_m`` (bisection in log nu)."""
+    lo, hi = math.log(nu_guess / 8.0), math.log(nu_guess * 8.0)
+
+    def f(ln: float) -> float:
+        return line.friction_gradient_pa_m(flow_m3_s, math.exp(ln)) - gradient_pa_m
+
+    f_lo, f_hi = f(lo), f(hi)
+    if not (f_lo <= 0.0 <= f_hi):
+        return None
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if f(mid) > 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return math.exp(0.5 * (lo + hi))
