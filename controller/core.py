@@ -107,8 +107,8 @@ class ControlCore:
             self.run = (True, False)
         elif command == "stop":
             self._begin_stop(t_s)
-        elif command == "manual" and self.op.manual_speeds is None:
-            self.op.manual_speeds = self.applied
+        elif command == "manual":
+            self.op.manual_speeds = self.applied  # Manual starts where the pumps are, every time
         return tr
 
     def _begin_stop(self, t_s: float) -> None:

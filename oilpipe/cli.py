@@ -83,6 +83,7 @@ def _add_optional_commands(sub) -> None:
         ("plant_sim.process", "plant", "run the plant simulator as a PLC on Modbus TCP / OPC UA"),
         ("plant_sim.admin", "plant-fault", "inject a fault into a running plant simulator"),
         ("controller.service.main", "controller", "run the controller service (2 s soft-PLC cycle)"),
+        ("controller.service.dispatch_users", "dispatch-user", "manage the dispatch OPC UA users (hashed passwords)"),
         ("oilpipe.hil", "hil", "run plant and controller as separate processes on a scenario"),
         ("oilpipe.bench", "bench", "run the benchmarks and print their figures"),
     ):

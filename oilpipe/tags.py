@@ -74,7 +74,7 @@ class ModbusConfig(Frozen):
 
 class OpcuaConfig(Frozen):
     namespace_uri: str = Field("urn:oilpipe:plant", min_length=1)
-    endpoint: str = Field("opc.tcp://127.0.0.1:4840/oilpipe/plant", pattern=r"^opc\.tcp://")
+    endpoint: str = Field("opc.tcp://127.0.0.1:4841/oilpipe/plant", pattern=r"^opc\.tcp://")
 
 
 class Tag(Frozen):

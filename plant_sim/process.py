@@ -590,7 +590,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fault-injection channel on 127.0.0.1 (default %(default)s; 0: any free)")
     parser.add_argument("--opcua", action="store_true", help="serve the same tags over OPC UA too")
     parser.add_argument("--opcua-endpoint", default=None,
-                        help="OPC UA endpoint (default from the tag table, opc.tcp://127.0.0.1:4840/oilpipe/plant)")
+                        help="OPC UA endpoint (default from the tag table, opc.tcp://127.0.0.1:4841/oilpipe/plant)")
     parser.add_argument("--time-scale", type=float, default=1.0,
                         help="real-time mode: simulated seconds per wall second (default 1)")
     parser.add_argument("--lockstep", action="store_true",

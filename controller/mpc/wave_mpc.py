@@ -123,6 +123,20 @@ class WaveKalman:
         i = self.model.n_states - 1
         self.P[i, i] = max(self.P[i, i], v)
 
+    def reopen_g(self, variance: float, age_cycles: int) -> None:
+        """Add ``variance`` (Pa/m)^2 along the state a g_d step ``age_cycles`` old has produced by now."""
+        m = self.model
+        ns = m.n_states
+        w = np.zeros(self.n)
+        w[ns - 1] = 1.0
+        f = np.zeros(self.n)
+        f[: ns - 1] = m.F[: ns - 1, ns - 1] / self._d[: ns - 1]  # one cycle of a unit g_d, scaled units
+        acc = np.zeros(self.n)
+        for _ in range(int(age_cycles)):
+            acc = self.F @ acc + f
+        w += acc
+        self.P = self.P + variance * np.outer(w, w)
+
     def predict(self, dn_old: Array, dn_new: Array) -> None:
         self.z = self.F @ self.z + self.G_old @ dn_old + self.G_new @ dn_new
         FP = self.F @ self.P
@@ -232,6 +246,7 @@ class WaveMpc:
         self._speeds_last: tuple[float, ...] | None = None
         self._nu_hat = self._nu_nominal
         self._cusum_hi = self._cusum_lo = 0.0
+        self._run_hi = self._run_lo = 0
         self._jumps = 0
         self._bias: dict[str, float] = {}
         self._rows_cache: dict[str, _Rows] = {}
@@ -497,6 +512,7 @@ class WaveMpc:
         self.kf = self._new_filter(m, np.concatenate([x0, np.zeros(nb)]), P0)
         self.monitor.reset()
         self._cusum_hi = self._cusum_lo = 0.0
+        self._run_hi = self._run_lo = 0
 
     def _observe(self, pv: ProcessValues, setpoint: float, applied) -> dict:
         ks = self.settings.kalman
@@ -555,14 +571,25 @@ class WaveMpc:
         return {"speeds": speeds, "kf_updated": updated, "nis": nis, "outlier": outlier}
 
     def _jump_test(self, z: float) -> None:
+        """Two-sided CUSUM on the normalised g_d update; an alarm re-opens the covariance along the step.
+
+        The statistic's run length (cycles since it last left zero) estimates
+        when the change began; the covariance is raised along the state a
+        g_d step of that age would have produced by now, so the next updates
+        move g_d and the wave states together, consistently.
+        """
         ks = self.settings.kalman
         if self.ws.jump_friction_variance == 0.0:
             return
         self._cusum_hi = max(0.0, self._cusum_hi + z - ks.jump_cusum_drift)
         self._cusum_lo = max(0.0, self._cusum_lo - z - ks.jump_cusum_drift)
+        self._run_hi = self._run_hi + 1 if self._cusum_hi > 0.0 else 0
+        self._run_lo = self._run_lo + 1 if self._cusum_lo > 0.0 else 0
         if max(self._cusum_hi, self._cusum_lo) > ks.jump_cusum_threshold:
+            age = self._run_hi if self._cusum_hi > self._cusum_lo else self._run_lo
             self._cusum_hi = self._cusum_lo = 0.0
-            self.kf.raise_g_variance(self.ws.jump_friction_variance)
+            self._run_hi = self._run_lo = 0
+            self.kf.reopen_g(self.ws.jump_friction_variance, min(age, self.ws.prediction_horizon))
             self._jumps += 1
 
     def _update_viscosity(self, updated: bool) -> None:
