@@ -40,6 +40,6 @@ VOLUME ["/var/lib/oilpipe/data", "/var/lib/oilpipe/pki"]
 # 4840 dispatch OPC UA (controller), 5020 Modbus TCP and 4841 OPC UA (plant), 9100 metrics + health (controller)
 EXPOSE 4840 4841 5020 9100
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
-    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:9100/health', timeout=2).status == 200 else 1)"]
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:9100/healthz', timeout=2).status == 200 else 1)"]
 ENTRYPOINT ["oilpipe"]
 CMD ["controller", "--config", "/etc/oilpipe/service.toml"]

@@ -29,7 +29,10 @@ services:
 
   controller:
     image: oilpipe:0.1.0
-    command: ["controller", "--config", "/etc/oilpipe/service.toml", "--plant-host", "plant", "--plant-port", "5020"]
+    # deploy/config/service.toml (plant host, probes on 0.0.0.0:9100, state on the volume) is laid over
+    # config/service.toml. Users: docker compose run --rm controller dispatch-user add NAME --role operator
+    #   --file /var/lib/oilpipe/pki/users.toml  (the server certificate is created in pki on first start)
+    command: ["controller", "--config", "/etc/oilpipe/service.toml"]
     environment:
       OILPIPE_CONFIG_DIR: /etc/oilpipe
     depends_on:
@@ -37,10 +40,18 @@ services:
         condition: service_healthy
     volumes:
       - ../config:/etc/oilpipe:ro
+      - ./config/service.toml:/etc/oilpipe/service.toml:ro
+      - ./config/dispatch.container.toml:/etc/oilpipe/dispatch.container.toml:ro
       - historian:/var/lib/oilpipe/data
       - pki:/var/lib/oilpipe/pki
     ports:
-      - "4840:4840"   # dispatch OPC UA for the operators' clients
+      - "4840:4840"   # dispatch OPC UA for the operators' clients (the only published port)
+    healthcheck:
+      test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:9100/healthz', timeout=2).status == 200 else 1)"]
+      interval: 10s
+      timeout: 3s
+      retries: 3
+      start_period: 20s
     networks: [pipeline]
     restart: unless-stopped
     read_only: true

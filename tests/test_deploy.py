@@ -79,3 +79,16 @@ def _commands() -> list[list[str]]:
 @pytest.mark.parametrize("argv", _commands(), ids=lambda a: shlex.join(a)[:60])
 def test_deployed_commands_parse(argv):
     build_parser().parse_args(argv)  # SystemExit (exit code 2) on an unknown option or subcommand
+
+
+def test_container_configs_validate_and_fit_the_probes():
+    from controller.service.config import load_service_config
+    from controller.service.dispatch_config import load_dispatch_config
+
+    svc = load_service_config(ROOT / "deploy" / "config" / "service.toml")
+    assert svc.telemetry.host == "0.0.0.0" and svc.telemetry.port == 9100  # what the probes and Prometheus hit
+    assert str(svc.historian.path).startswith("/var/lib/oilpipe/data")  # the volume, not the read-only root
+    disp = load_dispatch_config(ROOT / "deploy" / "config" / "dispatch.container.toml")
+    assert disp.endpoint.endswith(":4840/oilpipe/controller")
+    assert str(disp.security.rejected_dir).startswith("/var/lib/oilpipe/data")  # pki is a read-only secret
+    assert "9100/healthz" in (ROOT / "Dockerfile").read_text()

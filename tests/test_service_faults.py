@@ -260,3 +260,28 @@ def test_controller_killed_and_restarted_takes_over_warm(procs, tmp_path):
     assert_speeds_in_range(run1 + run2)
     second.signal(signal.SIGTERM)
     assert second.wait(15) == 0
+
+
+def test_station_trip_reaches_the_core_through_the_tags(procs, tmp_path):
+    """NPS2 trips (scenario, plant side): its state bit reaches the core, which stops the line under control."""
+    from controller.settings import ControllerSettings
+    from oilpipe.study import run_scenario
+
+    sc = write_scenario(tmp_path / "trip.toml", "trip", 600.0,
+                        '[[events]]\nkind = "station_trip"\nt_s = 60.0\nstation = "NPS2"\n')
+    db = run_to_end(procs, tmp_path, sc, "--controller", "mpc")
+    rows = read_cycles(db)
+    stops = [e for e in read_events(db, "mode_change") if e["data"]["to"] == "Stopping"]
+    assert stops and stops[0]["data"]["reason"] == "station tripped: NPS2"
+    assert "NPS2 tripped" in [e["message"] for e in read_events(db, "alarm")]
+    after = [r for r in rows if r["t_s"] > stops[0]["t_s"]]
+    assert after and all(r["mode"] == "Stopping" for r in after)
+    assert_speeds_in_range([r for r in rows if r["t_s"] < stops[0]["t_s"]])
+    assert all(0.0 <= r["speed_cmd_1"] <= SPEED_MAX[0] and 0.0 <= r["speed_cmd_2"] <= SPEED_MAX[1] for r in after)
+    # The same run as the offline study, mode by mode.
+    scenario = load_scenario(sc)
+    rec, check = replay_study_record(db, scenario, PLANT, "mpc")
+    assert check["measurement_mismatches"] == 0
+    offline = run_scenario(scenario, PLANT, ControllerSettings(), "mpc")
+    assert rec.strings("mode") == offline.strings("mode")
+    assert evaluate(rec)["limit_violation_cycles"] == evaluate(offline)["limit_violation_cycles"]

@@ -222,6 +222,9 @@ class WaveSettings(Frozen):
     pressure_bias_initial_bar: float = Field(
         0.3, gt=0.0, le=100.0, description="initial uncertainty of each transmitter's bias, 1 sigma [bar]"
     )
+    pressure_regate_cycles: int = Field(
+        5, ge=1, le=10000, description="a transmitter gated out this many cycles in a row gets its bias restarted [-]"
+    )
     restart_flow_filter_s: float = Field(
         30.0, gt=0.0, le=3600.0, description="low-pass of the meter used when the filter restarts steady [s]"
     )

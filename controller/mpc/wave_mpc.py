@@ -123,6 +123,16 @@ class WaveKalman:
         i = self.model.n_states - 1
         self.P[i, i] = max(self.P[i, i], v)
 
+    def reset_bias(self, j: int, y_j: float, variance: float) -> None:
+        """Bias of pressure channel ``j`` set so that the channel matches ``y_j`` now, uncorrelated, with ``variance``."""
+        i = self.model.n_states + j
+        row = self.C[1 + j].copy()
+        row[i] = 0.0
+        self.z[i] = y_j - float(row @ self.z)
+        self.P[i, :] = 0.0
+        self.P[:, i] = 0.0
+        self.P[i, i] = variance
+
     def reopen_g(self, variance: float, age_cycles: int) -> None:
         """Add ``variance`` (Pa/m)^2 along the state a g_d step ``age_cycles`` old has produced by now."""
         m = self.model
@@ -260,6 +270,7 @@ class WaveMpc:
         self._relin = ""
         self._y_filtered: float | None = None
         self._y_count = 0
+        self._gated = np.zeros(0, dtype=int)
 
     # ------------------------------------------------------------------ protocol
     def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
@@ -489,7 +500,7 @@ class WaveMpc:
             return self.model.flow_m3_s
         return float(self.model.flow_m3_s + self.model.meter_row @ self.kf.x)
 
-    def _steady_start(self, speeds: tuple[float, ...], y: float | None) -> None:
+    def _steady_start(self, speeds: tuple[float, ...], y: float | None, pv: ProcessValues | None = None) -> None:
         """Filter from a steady state at the measured speeds, g_d fitted to the (low-passed) meter.
 
         The prior is the steady line with an uncertain friction disturbance: the
@@ -509,7 +520,14 @@ class WaveMpc:
         P0 = np.zeros((m.n_states + nb, m.n_states + nb))
         P0[: m.n_states, : m.n_states] = self.ws.initial_friction_variance * np.outer(v, v)
         P0[m.n_states:, m.n_states:] = np.eye(nb) * self.ws.pressure_bias_initial_bar**2
-        self.kf = self._new_filter(m, np.concatenate([x0, np.zeros(nb)]), P0)
+        b0 = np.zeros(nb)
+        if pv is not None and nb:
+            # Each transmitter's bias starts at what the steady model misses now (linearisation error,
+            # a line not yet steady); the random walk lets it follow as the line settles.
+            yv, use = self._measurement(pv, None)
+            b0[use[1:]] = (yv[1:] - np.array([row[: m.n_nodes] @ x0[: m.n_nodes] for _, row in self._channels]) / BAR)[use[1:]]
+        self.kf = self._new_filter(m, np.concatenate([x0, b0]), P0)
+        self._gated = np.zeros(nb, dtype=int)
         self.monitor.reset()
         self._cusum_hi = self._cusum_lo = 0.0
         self._run_hi = self._run_lo = 0
@@ -540,7 +558,7 @@ class WaveMpc:
             self._steady_start(speeds, y)
             self._live = all_on and near
         elif not self._live:
-            self._steady_start(speeds, y)
+            self._steady_start(speeds, y, pv)
             self._live = True
         else:
             s0 = np.asarray(self._speeds_last, dtype=float) - self._n0
@@ -558,6 +576,11 @@ class WaveMpc:
                 gate = np.ones(use.size, dtype=bool)
                 gate[use] = z2 <= ks.outlier_gate
                 outlier = bool(use[0] and not gate[0])
+                # A transmitter gated out cycle after cycle has a wrong bias, not spikes: restart its bias.
+                self._gated = np.where(use[1:] & ~gate[1:], self._gated + 1, 0)
+                for j in np.flatnonzero(self._gated >= self.ws.pressure_regate_cycles):
+                    self.kf.reset_bias(int(j), yv[1 + j], self.ws.pressure_bias_initial_bar**2)
+                    self._gated[j] = 0
                 use &= gate
                 if np.any(use):
                     zg = self.kf.update(yv, use)

@@ -131,6 +131,16 @@ class PlantView:
     plant_time_s: float
     step_ack: int
 
+    def states(self, stations: list[str]) -> dict[str, bool]:
+        """The station state bits under their tag names, as the core reads them (``nps2_tripped``...)."""
+        out: dict[str, bool] = {}
+        for k, name in enumerate(stations):
+            out[station_tag(name, "running")] = self.running[k]
+            out[station_tag(name, "tripped")] = self.tripped[k]
+            out[station_tag(name, "local_mode")] = self.local[k]
+            out[station_tag(name, "cutback_active")] = self.cutback[k]
+        return out
+
     @classmethod
     def from_tags(cls, tagio: TagInterface, stations: list[str]) -> PlantView:
         codec_bits = tagio.table
@@ -409,7 +419,10 @@ class ControlCycle:
                 self.handle.apply_pending(t_s, cfg.cycle.cycle_s)
                 if self.script is not None and view is not None:
                     self.script.apply(self.core, view.plant_time_s, t_s, events)
-            result, why = await self._compute(self.tagio.measurements(), t_s)
+            readings: dict = self.tagio.measurements()
+            if view is not None:
+                readings.update(view.states(self.stations))  # running, tripped, local mode, cut-back
+            result, why = await self._compute(readings, t_s)
             if result is not None and not self._within_limits(result):
                 why, result = f"non-finite or out-of-range speeds {result.speeds}", None
         stages["compute"] = time.perf_counter() - c1

@@ -47,13 +47,13 @@ spec:
               containerPort: 9100
           readinessProbe:
             httpGet:
-              path: /ready
+              path: /readyz
               port: http
             periodSeconds: 5
             failureThreshold: 2
           livenessProbe:
             httpGet:
-              path: /health
+              path: /healthz
               port: http
             initialDelaySeconds: 20
             periodSeconds: 10
@@ -74,6 +74,9 @@ spec:
             - name: config
               mountPath: /etc/oilpipe
               readOnly: true
+            - name: scenarios
+              mountPath: /etc/oilpipe/scenarios
+              readOnly: true
             - name: secrets
               mountPath: /var/lib/oilpipe/pki
               readOnly: true
@@ -85,9 +88,22 @@ spec:
         - name: config
           configMap:
             name: oilpipe-config
+        - name: scenarios
+          configMap:
+            name: oilpipe-scenarios
         - name: secrets
           secret:
             secretName: oilpipe-secrets
+            # Flat secret keys laid out as the dispatch server expects them.
+            items:
+              - key: users.toml
+                path: users.toml
+              - key: server_cert.der
+                path: server_cert.der
+              - key: server_key.pem
+                path: server_key.pem
+              - key: operator-client.der
+                path: trusted/operator-client.der
         - name: tmp
           emptyDir: {}
   volumeClaimTemplates:

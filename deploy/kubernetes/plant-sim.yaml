@@ -61,12 +61,18 @@ spec:
             - name: config
               mountPath: /etc/oilpipe
               readOnly: true
+            - name: scenarios
+              mountPath: /etc/oilpipe/scenarios
+              readOnly: true
             - name: tmp
               mountPath: /tmp
       volumes:
         - name: config
           configMap:
             name: oilpipe-config
+        - name: scenarios
+          configMap:
+            name: oilpipe-scenarios
         - name: tmp
           emptyDir: {}
 ---
