@@ -10,16 +10,25 @@ x = L), runs the drive ramps, sub-steps the control cycle and keeps the
 records a transient study needs (column-separation events, pressure
 envelope, volume balance).
 
-Initial state: from rest, the lumped model's static profile (flooring
-included) with no flow; with speeds given, the lumped profile for the given
-flow, which for a steady flow is the MOC's exact discrete steady state
-(see :mod:`plant_sim.moc`).
+Initial state: from rest, the line shut in at the tank farm and liquid-full
+(the static head of a column whose highest point holds the transient line
+minimum plus 0.3 bar; see :class:`TerminalValve`); with speeds given, the
+lumped profile for the given flow, which for a steady flow is the MOC's
+exact discrete steady state (see :mod:`plant_sim.moc`).
+
+The tank farm's delivery valve (``terminal="auto"``, the default) is run by
+the terminal: shut at rest, it opens when the stations push the line-side
+pressure above the shut-in pressure, and it closes when the delivered flow
+falls below the flow that still holds the line full, so the line stays
+packed at rest instead of draining into the tank farm. ``set_delivery_valve``
+moves it at once and hands it to manual operation.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,7 +37,7 @@ from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.friction import friction_gradient_array_pa_m
 from oilpipe.hydraulics.line import BAR, Line, Profile, flow_derivative_m3_s2
 from plant_sim.moc import (
-    DeliveryValve,
+    JunctionResult,
     MocConfig,
     MocGrid,
     MocState,
@@ -39,9 +48,10 @@ from plant_sim.moc import (
     uniform_state,
     vardy_brunone_k,
 )
+from plant_sim.moc import _outlet_with_cavity as outlet_with_cavity
 from plant_sim.model import PlantOutputs, ramp_speeds
 
-__all__ = ["ColumnSeparationEvent", "MocPlant", "lumped_profile_on_grid"]
+__all__ = ["ColumnSeparationEvent", "MocPlant", "TerminalValve", "lumped_profile_on_grid"]
 
 
 @dataclass(frozen=True)
@@ -85,6 +95,80 @@ def lumped_profile_on_grid(
     for k in range(len(p.stations) - 1, -1, -1):
         pressure[: grid.section_start[k]] -= rises[k]
     return np.maximum(pressure, p.atmospheric_pressure_bar * BAR)
+
+
+@dataclass
+class TerminalValve:
+    """The tank farm's delivery valve, with the terminal's opening and closing strokes.
+
+    Fully open (``opening`` 1) it is the tank at fixed pressure, as
+    ``plant_sim.moc.DeliveryValve``; shut (0) it passes nothing and a vapour
+    pocket forms if the line pulls away from it. In between it follows a
+    characterised stroke, the way a positioner-driven terminal valve does:
+
+    - opening (``direction`` +1): its pressure drop falls linearly from the
+      line-side pressure at the start of the stroke to zero, so the line
+      unpacks into the tank over the stroke instead of at once;
+    - closing (-1): the delivered flow falls linearly from its value at the
+      start of the stroke to zero.
+
+    Reverse flow from the tank into the line is allowed only fully open (the
+    tank farm is a reservoir, not a check valve; a throttled valve on the way
+    shut or open passes forward flow only).
+    """
+
+    pressure_pa: float
+    stroke_s: float = 60.0
+    opening: float = 1.0
+    direction: int = 0
+    """+1 opening, -1 closing, 0 at rest."""
+    start_value: float = 0.0
+    """Line-side pressure [Pa] (opening) or flow [m^3/s] (closing) when the stroke began."""
+
+    @property
+    def open(self) -> bool:
+        return self.opening > 0.0
+
+    @open.setter
+    def open(self, value: bool) -> None:
+        self.opening = 1.0 if value else 0.0
+        self.direction = 0
+
+    def start(self, direction: int, value: float) -> None:
+        self.direction = int(direction)
+        self.start_value = float(value)
+
+    def advance(self, dt_s: float) -> None:
+        if self.direction == 0:
+            return
+        self.opening = min(max(self.opening + self.direction * dt_s / self.stroke_s, 0.0), 1.0)
+        if self.opening in (0.0, 1.0):
+            self.direction = 0
+
+    def solve(self, t_s, cp, b_up, cm, b_dn, cavity_m3, dt_s, p_vapour_pa) -> JunctionResult:
+        if cp is None or b_up is None:
+            raise ValueError("TerminalValve is an outlet boundary")
+        if self.opening >= 1.0:
+            # Open onto the tank (above vapour pressure): a pocket left from a closure is filled at once.
+            return JunctionResult(self.pressure_pa, (cp - self.pressure_pa) / b_up, math.nan, math.nan)
+        if self.opening <= 0.0:
+            return outlet_with_cavity(cp, b_up, 0.0, cavity_m3, dt_s, p_vapour_pa)
+        if self.direction < 0:
+            q = max(self.start_value, 0.0) * self.opening
+        else:
+            p_b = self.pressure_pa + (self.start_value - self.pressure_pa) * (1.0 - self.opening)
+            q = max((cp - p_b) / b_up, 0.0)
+        return outlet_with_cavity(cp, b_up, q, cavity_m3, dt_s, p_vapour_pa)
+
+
+TERMINAL_KEEP_MARGIN_BAR = 0.3
+"""The shut-in line's highest point is held this far above the transient line minimum. [bar]"""
+TERMINAL_OPEN_MARGIN_BAR = 0.2
+"""The stations must push the line side this far above the shut-in pressure before the valve opens. [bar]"""
+TERMINAL_STROKE_S = 60.0
+"""Opening and closing stroke of the delivery valve. [s]"""
+TERMINAL_ARM_FACTOR = 1.2
+"""After opening, the valve closes on low flow only once the flow has exceeded this times the closing flow. [-]"""
 
 
 class _Interp:
@@ -133,6 +217,7 @@ class MocPlant:
         flow_m3_s: float = 0.0,
         speeds: tuple[float, ...] | None = None,
         moc: MocConfig | None = None,
+        terminal: Literal["auto", "manual"] = "auto",
     ):
         self.config = config
         self.moc = moc if moc is not None else config.moc
@@ -153,17 +238,31 @@ class MocPlant:
             )
             for k, s in enumerate(p.stations)
         ]
-        self._valve = DeliveryValve(p.tank_pressure_bar * BAR)
+        self._valve = TerminalValve(p.tank_pressure_bar * BAR, stroke_s=TERMINAL_STROKE_S)
         self._junctions = [*self._stations, self._valve]
         self._p_vapour = self.moc.vapour_pressure_bar * BAR
         self._dvcm = self.moc.cavitation == "dvcm"
+        self.terminal = terminal
+        g = self.grid
+        # The shut-in line holds its highest point at the transient line minimum plus a margin.
+        self._z_top = float(np.max(g.z_m))
+        self.shut_in_min_bar = config.limits.line_pressure_min_transient_bar + TERMINAL_KEEP_MARGIN_BAR
+        self.shut_in_bar = self.shut_in_min_bar + self.line.rho_g * (self._z_top - float(g.z_m[-1])) / BAR
+        """Line-side pressure of the shut valve that keeps the line full at rest. [bar]"""
+        self.close_flow_m3_s = self._full_line_flow(self.shut_in_min_bar)
+        """Delivered flow below which the open line could not stay full: the terminal closes. [m^3/s]"""
+        self._armed = False
 
         q0 = float(flow_m3_s)
-        dqdt = flow_derivative_m3_s2(self.line, q0, self._speeds, self._nu)
-        p0 = lumped_profile_on_grid(self.line, self.grid, q0, dqdt, self._speeds, self._nu)
+        if speeds is None and terminal == "auto":
+            p0 = self.shut_in_min_bar * BAR + self.line.rho_g * (self._z_top - g.z_m)
+            q0 = 0.0
+            self._valve.open = False
+        else:
+            dqdt = flow_derivative_m3_s2(self.line, q0, self._speeds, self._nu)
+            p0 = lumped_profile_on_grid(self.line, self.grid, q0, dqdt, self._speeds, self._nu)
         self._state: MocState = uniform_state(p0, q0)
 
-        g = self.grid
         self._line_nodes = np.ones(g.n_nodes, dtype=bool)
         self._line_nodes[list(g.section_end[:-1])] = False  # station suctions are not line nodes
         lim = config.limits
@@ -234,6 +333,8 @@ class MocPlant:
             for st, n0, n1 in zip(self._stations, self._speeds, new_speeds, strict=True):
                 st.speed = n0 + frac * (n1 - n0)
             old = self._state
+            if self.terminal == "auto":
+                self._terminal_logic(old, dt)
             new = moc_step(g, old, self._junctions, gradient, brunone, pv)
             new = replace(new, t_s=k * dt)  # the clock from the step count, free of summed round-off
             self.volume_in_m3 += 0.5 * dt * (old.q_dn_m3_s[i_in] + new.q_dn_m3_s[i_in])
@@ -252,8 +353,61 @@ class MocPlant:
 
     # Extra commands and records of the transient model --------------------
     def set_delivery_valve(self, open_: bool) -> None:
-        """Open or shut (instantly) the delivery valve at the tank farm."""
+        """Open or shut (instantly) the delivery valve at the tank farm; the terminal logic stops acting."""
+        self.terminal = "manual"
         self._valve.open = bool(open_)
+
+    @property
+    def delivery_valve_opening(self) -> float:
+        """Opening of the delivery valve, 0 (shut) to 1 (open). [-]"""
+        return self._valve.opening
+
+    def _full_line_flow(self, p_min_bar: float) -> float:
+        """Least steady flow through the open valve that keeps every node at or above ``p_min_bar``. [m^3/s]
+
+        With no station adding head (a stop, or NPS-1 alone upstream), the
+        line between the high point and the tank farm is held up by its own
+        friction: P(x) = P_tank + G(Q) (L - x) + rho g (z_L - z(x)).
+        """
+        p = self.config.pipeline
+        g = self.grid
+        x, z = g.x_m, g.z_m
+
+        def low(q: float) -> float:
+            gr = self.line.friction_gradient_pa_m(q, self._nu)
+            return float(np.min(p.tank_pressure_bar * BAR + gr * (p.length_m - x) + self.line.rho_g * (z[-1] - z)))
+
+        if low(0.0) >= p_min_bar * BAR:
+            return 0.0
+        lo, hi = 0.0, 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if low(mid) >= p_min_bar * BAR:
+                hi = mid
+            else:
+                lo = mid
+        return hi
+
+    def _terminal_logic(self, s: MocState, dt_s: float) -> None:
+        """The terminal's valve sequence, evaluated before each MOC step on the present state."""
+        v = self._valve
+        i_out = self.grid.section_end[-1]
+        p_line = float(s.p_pa[i_out])
+        q_out = float(s.q_up_m3_s[i_out])
+        pushing = any(st.speed > 0.0 for st in self._stations)
+        if v.direction == 0 and v.opening <= 0.0:
+            # Shut: open once the stations push the line above its shut-in pressure.
+            if pushing and p_line >= (self.shut_in_bar + TERMINAL_OPEN_MARGIN_BAR) * BAR:
+                v.start(+1, p_line)
+                self._armed = False
+        elif v.direction == 0 and v.opening >= 1.0:
+            # Open: once the line has flowed properly, close when the flow falls to what keeps it full.
+            if q_out >= TERMINAL_ARM_FACTOR * self.close_flow_m3_s:
+                self._armed = True
+            elif self._armed and q_out < self.close_flow_m3_s:
+                v.start(-1, max(q_out, 0.0))
+                self._armed = False
+        v.advance(dt_s)
 
     @property
     def state(self) -> MocState:

@@ -192,7 +192,7 @@ class WaveSettings(Frozen):
         150, ge=10, le=1000, description="H_p [cycles]; must reach beyond the longest wave delay"
     )
     control_horizon: int = Field(3, ge=1, le=50, description="H_u [cycles]")
-    output_weight: float = Field(100.0, gt=0.0, description="Q_w per predicted instant [1/(m^3/s)^2]")
+    output_weight: float = Field(300.0, gt=0.0, description="Q_w per predicted instant [1/(m^3/s)^2]")
     move_weight: float = Field(50.0, gt=0.0, description="R_w per station [1/(speed)^2]")
     split_weight: float = Field(
         1e-3, ge=0.0, description="squared distance of the rises from the target split, per instant [1/bar^2]"
@@ -201,7 +201,7 @@ class WaveSettings(Frozen):
         1, ge=1, le=50, description="pressure limits at every this-many predicted instants (all of the first 5) [-]"
     )
     process_noise_friction: float = Field(
-        4e-4, gt=0.0, le=1e3, description="random-walk variance of the friction disturbance g_d per cycle [(Pa/m)^2]"
+        3e-5, gt=0.0, le=1e3, description="random-walk variance of the friction disturbance g_d per cycle [(Pa/m)^2]"
     )
     process_noise_flow: float = Field(
         1e-10, ge=0.0, le=1.0, description="white noise on every node flow of the model per cycle [(m^3/s)^2]"
@@ -210,10 +210,10 @@ class WaveSettings(Frozen):
         0.1, gt=0.0, le=1e6, description="P0 of g_d at a (re)start, mapped onto the steady state [(Pa/m)^2]"
     )
     jump_friction_variance: float = Field(
-        1.0, ge=0.0, le=1e6, description="on a CUSUM alarm P[g_d, g_d] is raised to at least this (0: off) [(Pa/m)^2]"
+        0.3, ge=0.0, le=1e6, description="on a CUSUM alarm P[g_d, g_d] is raised to at least this (0: off) [(Pa/m)^2]"
     )
     pressure_measurements: bool = Field(
-        False, description="the filter also reads the station and route pressure transmitters [-]"
+        True, description="the filter also reads the station and route pressure transmitters [-]"
     )
     pressure_noise_bar: float = Field(0.02, gt=0.0, le=10.0, description="transmitter noise, 1 sigma (R) [bar]")
     pressure_bias_noise_bar: float = Field(
@@ -234,6 +234,11 @@ class WaveSettings(Frozen):
     steady_init_band: float = Field(
         0.1, gt=0.0, le=1.0,
         description="outside setpoint * (1 +- band), or with a station off, the filter restarts steady at the meter [-]",
+    )
+    steady_init_speed_band: float = Field(
+        0.05, gt=0.0, le=1.0,
+        description="... and while a speed is further than this from the operating point's (the pump curves "
+        "are linearised there) [-]",
     )
 
 

@@ -255,6 +255,24 @@ class WaveModel:
         row[self.grid.section_start[station]] = 1.0
         return row
 
+    @property
+    def input_delays_s(self) -> tuple[float, ...]:
+        """Wave travel time from each station's discharge to the flow meter on the design grid. [s]
+
+        |x_meter - x_station| / c: the time before a speed change can show at the meter at all.
+        """
+        g = self.grid
+        x_m = self.line.pipeline.flow_meter_position_km * 1e3
+        out = []
+        for st in self.line.pipeline.stations:
+            x_k = st.position_km * 1e3
+            lo, hi = sorted((x_k, x_m))
+            t = 0.0
+            for s, (a, b) in enumerate(zip(g.bounds_m[:-1], g.bounds_m[1:], strict=True)):
+                t += max(min(b, hi) - max(a, lo), 0.0) / g.wave_speed_m_s[s]
+            out.append(t)
+        return tuple(out)
+
     # ------------------------------------------------------------------ steady state
     def steady_state(self, dn, g_d: float = 0.0) -> Array:
         """Steady deviation state for held speed deviations ``dn`` and disturbance ``g_d``."""

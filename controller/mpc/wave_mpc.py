@@ -341,6 +341,10 @@ class WaveMpc:
         q0, n0 = self._operating_point(setpoint, nu)
         old, old_ref = self.model, (self._ref_p, self._ref_q, self._ref_g) if self.model is not None else None
         m = WaveModel(self.line, q0, n0, nu, self.cycle_s, self.ws.substeps)
+        longest = max(m.input_delays_s) / self.cycle_s
+        if self.ws.prediction_horizon <= longest:
+            raise ValueError(f"wave.prediction_horizon = {self.ws.prediction_horizon} cycles does not reach beyond "
+                             f"the longest wave delay to the meter ({longest:.1f} cycles)")
         self.model = m
         self.lumped = linearise_exact(self.line, q0, n0, nu, self.cycle_s, "ramp", steady=True)
         self._ref_p, self._ref_q, self._ref_g = self._reference(m)
@@ -451,6 +455,7 @@ class WaveMpc:
         self._Phi_p = Phi[:, 1:, :]
         self._Fs = sparse.csr_matrix(np.where(np.abs(m.F) > 1e-15, m.F, 0.0))
         self._G_sum = m.G_old + m.G_new
+        self._free_cache: dict = {}
         M = np.zeros((hp + 1, n_u, nz))
         for i in range(1, hp + 1):
             for j in range(min(i, hu)):
@@ -548,7 +553,8 @@ class WaveMpc:
             self._build_model(setpoint, self._nu_hat)
         band = self.ws.steady_init_band * max(setpoint, 1e-3)
         all_on = all(pv.running) and all(s > 0.0 for s in speeds)
-        near = y is not None and abs(y - setpoint) <= band
+        near = (y is not None and abs(y - setpoint) <= band
+                and float(np.max(np.abs(np.asarray(speeds) - self._n0))) <= self.ws.steady_init_speed_band)
         cycles = 1
         if self._t_last is not None:
             cycles = max(int(round((pv.t_s - self._t_last) / self.cycle_s)), 0)
@@ -708,26 +714,37 @@ class WaveMpc:
         return t
 
     # ------------------------------------------------------------------ QP
-    def _free_response(self, speeds_now: Array, applied: Array) -> Array:
-        """States at k+1..k+H_p with the speeds held at ``applied`` (the drives ramp there over this cycle)."""
+    def _free_operator(self, key) -> tuple[Array, Array]:
+        """Free response of one output over the horizon: (O, W) with y(k+1+j) = O[j] x(k+1) + W[j] a.
+
+        ``key`` is ``"meter"`` or a node index (its pressure); ``a`` is the speed deviation held from
+        k+1 on. Computed once per model and output (the model is time-invariant).
+        """
+        hit = self._free_cache.get(key)
+        if hit is not None:
+            return hit
         m = self.model
         hp = self.ws.prediction_horizon
-        X = np.empty((hp, m.n_states))
-        x = self._Fs @ self.kf.x + m.G_old @ (speeds_now - self._n0) + m.G_new @ (applied - self._n0)
-        held = self._G_sum @ (applied - self._n0)
-        for i in range(hp):
-            X[i] = x
-            x = self._Fs @ x + held
-        return X
+        r = m.meter_row.copy() if key == "meter" else np.eye(1, m.n_states, int(key))[0]
+        rows = np.empty((hp, m.n_states))
+        W = np.zeros((hp, m.n_inputs))
+        for j in range(hp):
+            rows[j] = r
+            if j + 1 < hp:
+                W[j + 1] = W[j] + r @ self._G_sum
+            r = r @ m.F
+        self._free_cache[key] = (rows, W)
+        return rows, W
 
     def _solve(self, speeds_now: Array, applied: Array, target: SteadyTarget) -> WaveSolution:
         ws, ms = self.ws, self.settings.mpc
         m = self.model
         hp, hu, n_u = ws.prediction_horizon, ws.control_horizon, m.n_inputs
-        n = m.n_nodes
-        X = self._free_response(speeds_now, applied)
-        y_free = X @ m.meter_row
-        P_free = X[:, :n]
+        # State at k+1 with this cycle's ramp to ``applied``; from there the speeds are held.
+        held = applied - self._n0
+        x1 = self._Fs @ self.kf.x + m.G_old @ (speeds_now - self._n0) + m.G_new @ held
+        Om, Wm = self._free_operator("meter")
+        y_free = Om @ x1 + Wm @ held
         S_free = np.empty((hp + 1, n_u))
         S_free[0] = speeds_now
         S_free[1:] = applied
@@ -749,11 +766,18 @@ class WaveMpc:
         ]
         cons = [speed_bound_rows(pred, self._speed_min, self._speed_max, self.limits.rate_per_cycle, nz)]
         idx = self._instants
+        # Free node pressures only where a selected row looks (each row weighs at most two nodes).
+        nodes = sorted({int(i) for w in wrows for i in np.flatnonzero(w.weights)})
+        P_free = np.zeros((hp, m.n_nodes))
+        for i in nodes:
+            Oi, Wi = self._free_operator(i)
+            P_free[:, i] = Oi @ x1 + Wi @ held
+        Phi_p = self._Phi_p[:, nodes, :]
         if wrows:
-            W = np.vstack([w.weights for w in wrows])  # (r, n)
+            W = np.vstack([w.weights for w in wrows])[:, nodes]  # (r, nodes)
             ref = np.array([w.ref_bar + self._bias.get(w.row.name, 0.0) for w in wrows])
-            E = np.einsum("rn,hnz->hrz", W, self._Phi_p[idx]) / BAR  # (h, r, moves)
-            e = ref[None, :] + (P_free[idx] @ W.T) / BAR
+            E = np.einsum("rn,hnz->hrz", W, Phi_p[idx]) / BAR  # (h, r, moves)
+            e = ref[None, :] + (P_free[idx][:, nodes] @ W.T) / BAR
             lo = np.array([w.row.lower_bar for w in wrows])
             hi = np.array([w.row.upper_bar for w in wrows])
             h_ = idx.size
@@ -761,11 +785,11 @@ class WaveMpc:
             cons.append(soft_rows(E.reshape(h_ * len(wrows), -1), e.reshape(-1), np.tile(lo, h_), np.tile(hi, h_),
                                   c, nz))
         if discharge:
-            W = np.vstack([w.weights for w in discharge])
-            p_now = self._node_pressures_now()
-            now = W @ p_now / BAR
-            E = np.einsum("rn,hnz->hrz", W, self._Phi_p) / BAR
-            e = (P_free @ W.T + (W @ self._ref_p)[None, :]) / BAR
+            Wf = np.vstack([w.weights for w in discharge])
+            now = Wf @ self._node_pressures_now() / BAR
+            W = Wf[:, nodes]
+            E = np.einsum("rn,hnz->hrz", W, Phi_p) / BAR
+            e = (P_free[:, nodes] @ W.T + (Wf @ self._ref_p)[None, :]) / BAR
             E = np.concatenate([np.zeros((1, *E.shape[1:])), E])
             e = np.concatenate([now[None, :], e])
             dE = (E[1:] - E[:-1]).reshape(-1, n_moves)
@@ -807,7 +831,7 @@ class WaveMpc:
             "friction_disturbance_pa_m": g_d,
             "a_hat": float(self.lumped.a),
             "design_model": "wave",
-            "wave_delays_s": ",".join(f"{d:g}" for d in m.grid.delays_s),
+            "wave_delays_s": ",".join(f"{d:g}" for d in m.input_delays_s),
             "nis": float(nis) if math.isfinite(nis) else 0.0,
             "nis_window_mean": float(self.monitor.mean),
             "nis_window_bound": float(self.monitor.bound),
@@ -840,19 +864,27 @@ class WaveMpc:
 
 
 def _viscosity_for_gradient(line: Line, flow_m3_s: float, gradient_pa_m: float, nu_guess: float) -> float | None:
-    """Viscosity at which the friction gradient at ``flow_m3_s`` equals ``gradient_pa_m`` (bisection in log nu)."""
+    """Viscosity at which the friction gradient at ``flow_m3_s`` equals ``gradient_pa_m``. [m^2/s]
+
+    Secant iteration on log(nu) from the last estimate (a few friction evaluations per cycle); None
+    when it does not converge within nu_guess / 8 .. nu_guess * 8 (no turbulent solution near).
+    """
     lo, hi = math.log(nu_guess / 8.0), math.log(nu_guess * 8.0)
 
     def f(ln: float) -> float:
         return line.friction_gradient_pa_m(flow_m3_s, math.exp(ln)) - gradient_pa_m
 
-    f_lo, f_hi = f(lo), f(hi)
-    if not (f_lo <= 0.0 <= f_hi):
+    x0, x1 = math.log(nu_guess), math.log(nu_guess * 1.01)
+    f0, f1 = f(x0), f(x1)
+    for _ in range(30):
+        if abs(f1) <= 1e-9 * max(abs(gradient_pa_m), 1e-12):
+            break
+        if f1 == f0:
+            return None
+        x0, x1, f0 = x1, x1 - f1 * (x1 - x0) / (f1 - f0), f1
+        if not lo <= x1 <= hi:
+            return None
+        f1 = f(x1)
+    else:
         return None
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if f(mid) > 0.0:
-            hi = mid
-        else:
-            lo = mid
-    return math.exp(0.5 * (lo + hi))
+    return math.exp(x1)
