@@ -146,6 +146,20 @@ class ControlCore:
         cur[station] = float(speed)
         self.op.manual_speeds = (cur[0], cur[1])
 
+    def fall_back(self, kind: str, reason: str, t_s: float) -> None:
+        """A fallback for a reason only the service sees (plant link lost, a station in local mode)."""
+        self._fall_back(kind, reason, t_s)
+
+    def take_transitions(self) -> tuple[Transition, ...]:
+        """Transitions not yet returned by a step (the service collects them while the link is down)."""
+        out, self._pending = tuple(self._pending), []
+        return out
+
+    def resync(self, speeds: tuple[float, float], running: tuple[bool, bool]) -> None:
+        """Continue from what the plant does now: the next command starts from the pumps' actual speeds."""
+        self.applied = (float(speeds[0]), float(speeds[1]))
+        self.run = (bool(running[0]), bool(running[1]))
+
     def take_over(self, speeds: tuple[float, float], running: tuple[bool, bool], mode: Mode, t_s: float) -> None:
         """Start in a given state from the plant's actual speeds (warm restart, or a study in operation)."""
         self.applied = (float(speeds[0]), float(speeds[1]))

@@ -252,6 +252,7 @@ class MocPlant:
         self.close_flow_m3_s = self._full_line_flow(self.shut_in_min_bar)
         """Delivered flow below which the open line could not stay full: the terminal closes. [m^3/s]"""
         self._armed = False
+        self._locked = False
 
         q0 = float(flow_m3_s)
         if speeds is None and terminal == "auto":
@@ -395,9 +396,12 @@ class MocPlant:
         p_line = float(s.p_pa[i_out])
         q_out = float(s.q_up_m3_s[i_out])
         pushing = any(st.speed > 0.0 for st in self._stations)
+        if not pushing:
+            self._locked = False  # every station at rest: the next start may open the valve again
         if v.direction == 0 and v.opening <= 0.0:
-            # Shut: open once the stations push the line above its shut-in pressure.
-            if pushing and p_line >= (self.shut_in_bar + TERMINAL_OPEN_MARGIN_BAR) * BAR:
+            # Shut: open once the stations push the line above its shut-in pressure (not in the same run
+            # that closed it: a closure's own surge, or pumps still running down, must not reopen it).
+            if pushing and not self._locked and p_line >= (self.shut_in_bar + TERMINAL_OPEN_MARGIN_BAR) * BAR:
                 v.start(+1, p_line)
                 self._armed = False
         elif v.direction == 0 and v.opening >= 1.0:
@@ -407,6 +411,7 @@ class MocPlant:
             elif self._armed and q_out < self.close_flow_m3_s:
                 v.start(-1, max(q_out, 0.0))
                 self._armed = False
+                self._locked = True
         v.advance(dt_s)
 
     @property

@@ -154,3 +154,29 @@ def test_every_variable_and_alarm_is_documented():
     missing += [d.name for d in alarm_definitions(plant, AlarmConfig())
                 if d.name not in doc and d.name.replace("NPS2", "NPS1") not in doc]
     assert not missing, f"not in docs/dispatch-opcua.md: {missing}"
+
+
+def test_empty_trust_store_refuses_every_client_instead_of_crashing(tmp_path):
+    import asyncio
+
+    from asyncua import ua
+    from asyncua.ua.uaerrors import UaError
+    from cryptography import x509
+    from test_dispatch_harness import make_client_certificate
+
+    from controller.service.dispatch_security import ClientTrust
+
+    cert_path, _ = make_client_certificate(tmp_path / "clients", "someone")
+    cert = x509.load_der_x509_certificate(cert_path.read_bytes())
+    trust = ClientTrust(tmp_path / "trusted", tmp_path / "crl", tmp_path / "rejected")
+
+    async def check() -> int:
+        await trust.load()  # an empty trusted/ must not stop the server
+        try:
+            await trust.validate(cert, ua.ApplicationDescription())
+        except UaError as exc:
+            return exc.code
+        return 0
+
+    assert asyncio.run(check()) == ua.StatusCodes.BadCertificateUntrusted
+    assert trust.refused == 1 and list((tmp_path / "rejected").iterdir())

@@ -232,8 +232,10 @@ def test_cycle_that_is_not_a_whole_number_of_steps_carries_the_remainder():
     assert plant.state.t_s == pytest.approx(3.0)
 
 
-def test_starts_from_the_lumped_rest_profile():
-    moc, lumped = MocPlant(CFG).outputs, LumpedPlant(CFG).outputs
+def test_manual_terminal_starts_from_the_lumped_rest_profile():
+    # With the delivery valve left to the operator (terminal="manual") the rest state is the lumped
+    # model's: open onto the tank farm, floored at atmospheric (a line that drains, see the next tests).
+    moc, lumped = MocPlant(CFG, terminal="manual").outputs, LumpedPlant(CFG).outputs
     assert moc.running == lumped.running == (False, False)
     assert moc.speeds == lumped.speeds == (0.0, 0.0)
     # Interpolated between MOC nodes, where the floor at atmospheric puts a kink: 1e-3 bar, not exact.
@@ -254,3 +256,78 @@ def test_viscosity_jump_moves_the_moc_to_the_lumped_steady_flow(operating_point)
     assert out.flow_m3_s == pytest.approx(q_new, rel=2e-3)
     with pytest.raises(ValueError):
         plant.set_viscosity(0.0)
+
+
+def test_rest_state_is_shut_in_and_liquid_full():
+    # The study line cannot rest full with its valve open onto a 1.5 bar tank: the 22 m high point would
+    # sit at -0.38 bar. At rest the terminal keeps the valve shut and the line packed: a static column
+    # whose highest point holds the transient line minimum plus 0.3 bar. That is an exact discrete
+    # equilibrium of the MOC (no flow, no friction): it holds to round-off.
+    plant = MocPlant(CFG)
+    out = plant.outputs
+    assert plant.delivery_valve_opening == 0.0
+    assert out.flow_m3_s == 0.0
+    assert not out.slack_line
+    lim = CFG.limits.line_pressure_min_transient_bar
+    assert out.min_line_bar == pytest.approx(lim + 0.3, abs=1e-9)
+    assert plant.state.p_pa.min() / BAR == pytest.approx(lim + 0.3, abs=1e-9)
+    assert plant.shut_in_bar == pytest.approx(lim + 0.3 + LINE.rho_g * float(LINE.z_m.max()) / BAR, abs=0.01)
+    p0 = plant.state.p_pa.copy()
+    for _ in range(300):
+        plant.step((0.0, 0.0), 2.0)
+    assert np.max(np.abs(plant.state.p_pa - p0)) < 1e-6
+    assert plant.delivery_valve_opening == 0.0
+    assert not plant.cavitation_events
+
+
+def test_terminal_opens_on_the_start_up_and_the_line_never_goes_slack():
+    # NPS-1 alone ramped as in the start-up plan's first phase: it packs the shut line until the line
+    # side of the valve is 0.2 bar above the shut-in pressure, the valve opens over its stroke, and the
+    # flow builds up without the line going below the shut-in minimum.
+    plant = MocPlant(CFG)
+    plant.set_running(0, True)
+    opened_at = None
+    lowest = np.inf
+    for k in range(450):
+        n1 = min(0.12 + 0.0008 * k, 0.6)
+        out = plant.step((n1, 0.0), 2.0)
+        if opened_at is None and plant.delivery_valve_opening > 0.0:
+            opened_at = out.time_s
+        lowest = min(lowest, out.min_line_bar)
+    assert opened_at is not None and 100.0 < opened_at < 600.0
+    assert plant.delivery_valve_opening == 1.0
+    assert lowest >= CFG.limits.line_pressure_min_transient_bar + 0.3 - 1e-6
+    assert not plant.cavitation_events
+    assert out.flow_m3_s > plant.close_flow_m3_s
+
+
+def test_terminal_closes_on_low_flow_and_keeps_the_line_packed(operating_point):
+    # From steady operation NPS-1 alone ramps the flow down: below the flow that holds the line full
+    # (about 0.14 m3/s) the terminal closes over its stroke, the line stays full, the delivered flow
+    # goes to zero and stays there, and the pressures settle to a packed static line.
+    speeds, q0 = operating_point
+    plant = MocPlant(CFG, q0, speeds)
+    assert 0.1 < plant.close_flow_m3_s < 0.2
+    plant.set_running(1, False)
+    closed_at = None
+    for k in range(1200):
+        n1 = max(speeds[0] - 0.0008 * k, 0.0)
+        out = plant.step((n1, 0.0), 2.0)
+        if closed_at is None and plant.delivery_valve_opening == 0.0:
+            closed_at = out.time_s
+    assert closed_at is not None
+    assert out.flow_m3_s == 0.0
+    assert not out.slack_line
+    assert out.min_line_bar >= CFG.limits.line_pressure_min_transient_bar
+    assert plant.pressure_envelope_bar()[1].min() > CFG.moc.vapour_pressure_bar
+
+
+def test_an_explicit_valve_command_hands_the_terminal_to_manual(operating_point):
+    speeds, q0 = operating_point
+    plant = MocPlant(CFG, q0, speeds)
+    assert plant.terminal == "auto"
+    plant.set_delivery_valve(False)
+    assert plant.terminal == "manual" and plant.delivery_valve_opening == 0.0
+    for _ in range(200):  # the packing line pushes well above the opening pressure: nothing reopens it
+        plant.step(speeds, 2.0)
+    assert plant.delivery_valve_opening == 0.0

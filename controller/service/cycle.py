@@ -52,6 +52,7 @@ from controller.service.persist import capture_state, save_state
 from controller.service.tagio import TagInterface
 from controller.service.telemetry import ServiceMetrics
 from oilpipe.scenarios import CommandEvent, ManualSpeedEvent, ModeEvent, Scenario
+from oilpipe.signals import station_tag
 from oilpipe.tagcodec import next_counter
 
 __all__ = ["DeadlineTicker", "PlantView", "OperatorScript", "CycleOutcome", "ControlCycle", "MODE_REMOTE"]
@@ -59,17 +60,11 @@ __all__ = ["DeadlineTicker", "PlantView", "OperatorScript", "CycleOutcome", "Con
 log = logging.getLogger("controller.service.cycle")
 
 MODE_REMOTE = 1
-
-
-def station_tag(station: str, role: str) -> str:
-    """Tag name of a per-station signal (the tag table's convention): ``nps2_run``."""
-    return f"{station.lower()}_{role}"
-
 STAGES = ("read", "compute", "write", "publish", "record")
 OVERRUN_FRACTION = 0.1
+"""A cycle that starts more than this share of the period after its deadline is an overrun."""
 PRE_WAKE_S = 0.02
 """The long wait of a cycle ends this long before the deadline; a short wait ends it on time. [s]"""
-"""A cycle that starts more than this share of the period after its deadline is an overrun."""
 
 
 class DeadlineTicker:
@@ -298,14 +293,12 @@ class ControlCycle:
 
         Goes through the core's own fallback so that the transition is
         published in order with the core's and its healthy-cycle count restarts.
-        (``ControlCore._fall_back`` is private; see the wish list in
-        docs/controller-service.md.) When the link is down the core's
-        transitions are not collected by a step, so they are taken here.
+        When the link is down the core's transitions are not collected by a
+        step, so they are taken here.
         """
-        self.core._fall_back("hold", reason, t_s)
+        self.core.fall_back("hold", reason, t_s)
         if not self.tagio.available:
-            pending, self.core._pending = list(self.core._pending), []
-            self._transition_events(pending, events)
+            self._transition_events(list(self.core.take_transitions()), events)
 
     def core_time(self, plant_time_s: float | None, scheduled_s: float) -> float:
         """The core's time: the plant's in lockstep (kept increasing across a plant restart), else the tick's."""
@@ -329,8 +322,7 @@ class ControlCycle:
             events.append(Event("alarm", "no station running on the plant: controller goes to Stopped", t_s,
                                 data={"alarm": "plant_stopped"}))
             return
-        core.applied = (float(view.speeds[0]), float(view.speeds[1]))
-        core.run = (bool(view.running[0]), bool(view.running[1]))
+        core.resync((view.speeds[0], view.speeds[1]), (view.running[0], view.running[1]))
 
     # ---------------------------------------------------------------- the stages
     async def _compute(self, readings: dict[str, float | None], t_s: float) -> tuple[CycleResult | None, str]:

@@ -110,6 +110,7 @@ class ClientTrust:
         self._store = TrustStore([trusted_dir], [crl_dir])
         self._validator = CertificateValidator(CLIENT_CHECKS, self._store)
         self._stamp: tuple | None = None
+        self._empty = True
         self.refused = 0
 
     async def load(self) -> None:
@@ -124,7 +125,12 @@ class ClientTrust:
     async def _reload_if_changed(self) -> None:
         stamp = (_dir_stamp(self.trusted_dir), _dir_stamp(self.crl_dir))
         if stamp != self._stamp:
-            await self._store.load()
+            # asyncua cannot build an empty store: with no trusted certificate every client is refused.
+            self._empty = stamp[0][1] == 0
+            if not self._empty:
+                self._store = TrustStore([self.trusted_dir], [self.crl_dir])
+                self._validator = CertificateValidator(CLIENT_CHECKS, self._store)
+                await self._store.load()
             self._stamp = stamp
             log.info("trust store loaded from %s (%d entries)", self.trusted_dir, stamp[0][1])
 
@@ -143,6 +149,9 @@ class ClientTrust:
     async def validate(self, cert: x509.Certificate, app: ua.ApplicationDescription) -> None:
         """asyncua's CreateSession hook: raises ServiceError(BadCertificate...) when not acceptable."""
         await self._reload_if_changed()
+        if self._empty:
+            self._reject(cert, "untrusted (no trusted certificates)")
+            raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
         try:
             await self._validator.validate(cert, app)
         except ServiceError as exc:
@@ -159,7 +168,7 @@ class ClientTrust:
         if not cert.not_valid_before_utc <= now <= cert.not_valid_after_utc:
             self._reject(cert, "time")
             raise ServiceError(ua.StatusCodes.BadCertificateTimeInvalid)
-        if not self._store.is_trusted(cert):
+        if self._empty or not self._store.is_trusted(cert):
             self._reject(cert, "untrusted")
             raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
         if self._store.is_revoked(cert):

@@ -279,7 +279,7 @@ def replay_study_record(
 
     Analysis only (tests, benchmarks): the control path never imports the plant.
     """
-    from controller.service.cycle import station_tag
+    from oilpipe.signals import station_tag
     from oilpipe.study import RunRecord
     from oilpipe.tagcodec import float32_to_registers, registers_to_float32
     from oilpipe.tags import load_tag_table
