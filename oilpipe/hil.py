@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper", help="built-in scenario name or a TOML file (default: paper)")
     clock = parser.add_mutually_exclusive_group()
     clock.add_argument("--time-scale", type=float, default=None,
-                       help="model seconds per wall second (default 30; 1 = real time)")
+                       help="model seconds per wall second (default 60; 1 = real time)")
     clock.add_argument("--lockstep", action="store_true", help="deterministic: the controller steps the plant")
     parser.add_argument("--out", default="out/hil", help="output directory (default: out/hil)")
     parser.add_argument("--io", choices=("modbus", "opcua"), default="modbus", help="controller <-> plant protocol")
@@ -146,7 +146,7 @@ class HilRun:
         self.out = Path(args.out)
         self.work = self.out / "hil"
         self.lockstep = bool(args.lockstep)
-        self.time_scale = 1.0 if self.lockstep else float(args.time_scale or 30.0)
+        self.time_scale = 1.0 if self.lockstep else float(args.time_scale or 60.0)
         if not (math.isfinite(self.time_scale) and self.time_scale > 0):
             raise ConfigError(f"--time-scale {args.time_scale}: must be a positive number")
         self.operator = args.operator or ("script" if self.lockstep else "opcua")
@@ -190,7 +190,8 @@ class HilRun:
         pki = self.work / "pki"
         key = cert_gen.generate_private_key()
         cert = cert_gen.generate_self_signed_app_certificate(
-            key, "oilpipe-hil-operator", {}, [x509.UniformResourceIdentifier(CLIENT_URI), x509.DNSName("localhost")],
+            key, "oilpipe-hil-operator", {},
+            [x509.UniformResourceIdentifier(CLIENT_URI), x509.DNSName(socket.gethostname()), x509.DNSName("localhost")],
             extended=[ExtendedKeyUsageOID.CLIENT_AUTH], days=2)
         self.client_cert, self.client_key = pki / "hil-operator.der", pki / "hil-operator.pem"
         self.client_cert.write_bytes(cert.public_bytes(Encoding.DER))
@@ -267,6 +268,7 @@ class HilRun:
         while True:  # the dispatch server comes up after the service's ready line
             client = Client(self.dispatch_url, timeout=10.0)
             client.application_uri = CLIENT_URI
+            client.session_timeout = 600_000  # the server's ceiling; asyncua asks for an hour by default
             try:
                 if not server_cert.exists():
                     raise ConnectionError("no server certificate yet")

@@ -12,16 +12,17 @@ envelope, volume balance).
 
 Initial state: from rest, the line shut in at the tank farm and liquid-full
 (the static head of a column whose highest point holds the transient line
-minimum plus 0.3 bar; see :class:`TerminalValve`); with speeds given, the
+minimum plus 0.3 bar, held by the delivery valve, see :class:`TerminalValve`); with speeds given, the
 lumped profile for the given flow, which for a steady flow is the MOC's
 exact discrete steady state (see :mod:`plant_sim.moc`).
 
 The tank farm's delivery valve (``terminal="auto"``, the default) is run by
-the terminal: shut at rest, it opens when the stations push the line-side
-pressure above the shut-in pressure, and it closes when the delivered flow
-falls below the flow that still holds the line full, so the line stays
-packed at rest instead of draining into the tank farm. ``set_delivery_valve``
-moves it at once and hands it to manual operation.
+the terminal as a back-pressure valve: at low flow and at rest it sustains
+the line-side pressure that keeps the line full (so the line stays packed
+instead of draining into the tank farm, and a start pushes the first flow
+through it without an opening surge); at operating flow it is wide open
+onto the tank, the study's boundary. ``set_delivery_valve`` moves it at
+once and hands it to manual operation.
 """
 
 from __future__ import annotations
@@ -99,76 +100,77 @@ def lumped_profile_on_grid(
 
 @dataclass
 class TerminalValve:
-    """The tank farm's delivery valve, with the terminal's opening and closing strokes.
+    """The tank farm's delivery valve: a back-pressure valve with two settings, wide open or sustaining.
 
-    Fully open (``opening`` 1) it is the tank at fixed pressure, as
-    ``plant_sim.moc.DeliveryValve``; shut (0) it passes nothing and a vapour
-    pocket forms if the line pulls away from it. In between it follows a
-    characterised stroke, the way a positioner-driven terminal valve does:
+    - Wide open (set point at the tank pressure): the tank at fixed
+      pressure, exactly ``plant_sim.moc.DeliveryValve`` open (reverse flow
+      from the tank allowed: the tank farm is a reservoir).
+    - Sustaining (set point ``keep_pa``): the valve passes only what would
+      lift the line side above the set point, so the line upstream holds at
+      least that pressure; when the line cannot deliver it, the valve is shut
+      (no reverse flow) and a vapour pocket forms at it if the line pulls away.
 
-    - opening (``direction`` +1): its pressure drop falls linearly from the
-      line-side pressure at the start of the stroke to zero, so the line
-      unpacks into the tank over the stroke instead of at once;
-    - closing (-1): the delivered flow falls linearly from its value at the
-      start of the stroke to zero.
-
-    Reverse flow from the tank into the line is allowed only fully open (the
-    tank farm is a reservoir, not a check valve; a throttled valve on the way
-    shut or open passes forward flow only).
+    The set point moves between the two at ``ramp_pa_s`` (the valve's stroke),
+    so neither change sends a step into the line. ``shut`` is a manual closure.
     """
 
     pressure_pa: float
-    stroke_s: float = 60.0
-    opening: float = 1.0
-    direction: int = 0
-    """+1 opening, -1 closing, 0 at rest."""
-    start_value: float = 0.0
-    """Line-side pressure [Pa] (opening) or flow [m^3/s] (closing) when the stroke began."""
+    keep_pa: float
+    ramp_pa_s: float
+    set_pa: float = math.nan
+    target: Literal["open", "sustain"] = "open"
+    shut: bool = False
+
+    def __post_init__(self) -> None:
+        if math.isnan(self.set_pa):
+            self.set_pa = self.pressure_pa if self.target == "open" else self.keep_pa
 
     @property
     def open(self) -> bool:
-        return self.opening > 0.0
+        return not self.shut
 
     @open.setter
     def open(self, value: bool) -> None:
-        self.opening = 1.0 if value else 0.0
-        self.direction = 0
+        self.shut = not value
+        if value:
+            self.target, self.set_pa = "open", self.pressure_pa
 
-    def start(self, direction: int, value: float) -> None:
-        self.direction = int(direction)
-        self.start_value = float(value)
+    @property
+    def wide_open(self) -> bool:
+        return not self.shut and self.set_pa <= self.pressure_pa
+
+    @property
+    def opening(self) -> float:
+        """0 shut or sustaining at the full set point, 1 wide open, linear in the set point between. [-]"""
+        if self.shut:
+            return 0.0
+        return float(min(max((self.keep_pa - self.set_pa) / (self.keep_pa - self.pressure_pa), 0.0), 1.0))
 
     def advance(self, dt_s: float) -> None:
-        if self.direction == 0:
-            return
-        self.opening = min(max(self.opening + self.direction * dt_s / self.stroke_s, 0.0), 1.0)
-        if self.opening in (0.0, 1.0):
-            self.direction = 0
+        goal = self.pressure_pa if self.target == "open" else self.keep_pa
+        step = self.ramp_pa_s * dt_s
+        self.set_pa += max(-step, min(step, goal - self.set_pa))
 
     def solve(self, t_s, cp, b_up, cm, b_dn, cavity_m3, dt_s, p_vapour_pa) -> JunctionResult:
         if cp is None or b_up is None:
             raise ValueError("TerminalValve is an outlet boundary")
-        if self.opening >= 1.0:
+        if self.shut:
+            return outlet_with_cavity(cp, b_up, 0.0, cavity_m3, dt_s, p_vapour_pa)
+        if self.wide_open:
             # Open onto the tank (above vapour pressure): a pocket left from a closure is filled at once.
             return JunctionResult(self.pressure_pa, (cp - self.pressure_pa) / b_up, math.nan, math.nan)
-        if self.opening <= 0.0:
-            return outlet_with_cavity(cp, b_up, 0.0, cavity_m3, dt_s, p_vapour_pa)
-        if self.direction < 0:
-            q = max(self.start_value, 0.0) * self.opening
-        else:
-            p_b = self.pressure_pa + (self.start_value - self.pressure_pa) * (1.0 - self.opening)
-            q = max((cp - p_b) / b_up, 0.0)
+        q = max((cp - self.set_pa) / b_up, 0.0)
         return outlet_with_cavity(cp, b_up, q, cavity_m3, dt_s, p_vapour_pa)
 
 
 TERMINAL_KEEP_MARGIN_BAR = 0.3
-"""The shut-in line's highest point is held this far above the transient line minimum. [bar]"""
-TERMINAL_OPEN_MARGIN_BAR = 0.2
-"""The stations must push the line side this far above the shut-in pressure before the valve opens. [bar]"""
-TERMINAL_STROKE_S = 60.0
-"""Opening and closing stroke of the delivery valve. [s]"""
-TERMINAL_ARM_FACTOR = 1.2
-"""After opening, the valve closes on low flow only once the flow has exceeded this times the closing flow. [-]"""
+"""Sustaining, the valve holds the line's highest point this far above the transient line minimum. [bar]"""
+TERMINAL_STROKE_S = 120.0
+"""Time the set point takes between the tank pressure and the sustaining pressure. [s]"""
+TERMINAL_SUSTAIN_FACTOR = 1.4
+"""The valve goes to sustaining below this times the least flow that holds the open line full. [-]"""
+TERMINAL_OPEN_FACTOR = 1.6
+"""... and back to wide open above this times that flow. [-]"""
 
 
 class _Interp:
@@ -238,27 +240,28 @@ class MocPlant:
             )
             for k, s in enumerate(p.stations)
         ]
-        self._valve = TerminalValve(p.tank_pressure_bar * BAR, stroke_s=TERMINAL_STROKE_S)
-        self._junctions = [*self._stations, self._valve]
         self._p_vapour = self.moc.vapour_pressure_bar * BAR
         self._dvcm = self.moc.cavitation == "dvcm"
         self.terminal = terminal
         g = self.grid
-        # The shut-in line holds its highest point at the transient line minimum plus a margin.
+        # Sustaining, the valve holds the line's highest point at the transient line minimum plus a margin.
         self._z_top = float(np.max(g.z_m))
         self.shut_in_min_bar = config.limits.line_pressure_min_transient_bar + TERMINAL_KEEP_MARGIN_BAR
         self.shut_in_bar = self.shut_in_min_bar + self.line.rho_g * (self._z_top - float(g.z_m[-1])) / BAR
-        """Line-side pressure of the shut valve that keeps the line full at rest. [bar]"""
-        self.close_flow_m3_s = self._full_line_flow(self.shut_in_min_bar)
-        """Delivered flow below which the open line could not stay full: the terminal closes. [m^3/s]"""
-        self._armed = False
-        self._locked = False
+        """Line-side set point of the sustaining valve: the static head that keeps the line full at rest. [bar]"""
+        self.full_line_flow_m3_s = self._full_line_flow(self.shut_in_min_bar)
+        """Least steady flow through the wide-open valve that keeps the line full. [m^3/s]"""
+        tank = p.tank_pressure_bar * BAR
+        keep = self.shut_in_bar * BAR
+        self._valve = TerminalValve(tank, keep, (keep - tank) / TERMINAL_STROKE_S)
+        self._junctions = [*self._stations, self._valve]
 
         q0 = float(flow_m3_s)
         if speeds is None and terminal == "auto":
+            # At rest: shut in, liquid-full, the static column held at the set point.
             p0 = self.shut_in_min_bar * BAR + self.line.rho_g * (self._z_top - g.z_m)
             q0 = 0.0
-            self._valve.open = False
+            self._valve.target, self._valve.set_pa = "sustain", keep
         else:
             dqdt = flow_derivative_m3_s2(self.line, q0, self._speeds, self._nu)
             p0 = lumped_profile_on_grid(self.line, self.grid, q0, dqdt, self._speeds, self._nu)
@@ -360,7 +363,7 @@ class MocPlant:
 
     @property
     def delivery_valve_opening(self) -> float:
-        """Opening of the delivery valve, 0 (shut) to 1 (open). [-]"""
+        """Set point of the delivery valve: 1 wide open (tank pressure), 0 sustaining the shut-in pressure. [-]"""
         return self._valve.opening
 
     def _full_line_flow(self, p_min_bar: float) -> float:
@@ -390,28 +393,15 @@ class MocPlant:
         return hi
 
     def _terminal_logic(self, s: MocState, dt_s: float) -> None:
-        """The terminal's valve sequence, evaluated before each MOC step on the present state."""
+        """The terminal's valve setting, decided before each MOC step on the delivered flow."""
         v = self._valve
-        i_out = self.grid.section_end[-1]
-        p_line = float(s.p_pa[i_out])
-        q_out = float(s.q_up_m3_s[i_out])
-        pushing = any(st.speed > 0.0 for st in self._stations)
-        if not pushing:
-            self._locked = False  # every station at rest: the next start may open the valve again
-        if v.direction == 0 and v.opening <= 0.0:
-            # Shut: open once the stations push the line above its shut-in pressure (not in the same run
-            # that closed it: a closure's own surge, or pumps still running down, must not reopen it).
-            if pushing and not self._locked and p_line >= (self.shut_in_bar + TERMINAL_OPEN_MARGIN_BAR) * BAR:
-                v.start(+1, p_line)
-                self._armed = False
-        elif v.direction == 0 and v.opening >= 1.0:
-            # Open: once the line has flowed properly, close when the flow falls to what keeps it full.
-            if q_out >= TERMINAL_ARM_FACTOR * self.close_flow_m3_s:
-                self._armed = True
-            elif self._armed and q_out < self.close_flow_m3_s:
-                v.start(-1, max(q_out, 0.0))
-                self._armed = False
-                self._locked = True
+        if v.shut:
+            return
+        q_out = float(s.q_up_m3_s[self.grid.section_end[-1]])
+        if v.target == "sustain" and q_out >= TERMINAL_OPEN_FACTOR * self.full_line_flow_m3_s:
+            v.target = "open"
+        elif v.target == "open" and q_out < TERMINAL_SUSTAIN_FACTOR * self.full_line_flow_m3_s:
+            v.target = "sustain"
         v.advance(dt_s)
 
     @property

@@ -260,7 +260,7 @@ def test_viscosity_jump_moves_the_moc_to_the_lumped_steady_flow(operating_point)
 
 def test_rest_state_is_shut_in_and_liquid_full():
     # The study line cannot rest full with its valve open onto a 1.5 bar tank: the 22 m high point would
-    # sit at -0.38 bar. At rest the terminal keeps the valve shut and the line packed: a static column
+    # sit at -0.38 bar. At rest the terminal's back-pressure valve holds the line packed: a static column
     # whose highest point holds the transient line minimum plus 0.3 bar. That is an exact discrete
     # equilibrium of the MOC (no flow, no friction): it holds to round-off.
     plant = MocPlant(CFG)
@@ -276,50 +276,55 @@ def test_rest_state_is_shut_in_and_liquid_full():
     for _ in range(300):
         plant.step((0.0, 0.0), 2.0)
     assert np.max(np.abs(plant.state.p_pa - p0)) < 1e-6
-    assert plant.delivery_valve_opening == 0.0
+    assert plant.outputs.flow_m3_s == 0.0
     assert not plant.cavitation_events
 
 
-def test_terminal_opens_on_the_start_up_and_the_line_never_goes_slack():
-    # NPS-1 alone ramped as in the start-up plan's first phase: it packs the shut line until the line
-    # side of the valve is 0.2 bar above the shut-in pressure, the valve opens over its stroke, and the
-    # flow builds up without the line going below the shut-in minimum.
+def test_start_up_through_the_sustaining_valve_never_goes_slack():
+    # NPS-1 alone ramped as in the start-up plan's first phase: the first flow passes the valve once
+    # NPS-1 lifts the line side above the set point, and the valve goes wide open (tank pressure) once
+    # the flow holds the line full by itself; the line never falls below the sustained minimum.
     plant = MocPlant(CFG)
     plant.set_running(0, True)
-    opened_at = None
+    first_flow = wide_open = None
     lowest = np.inf
-    for k in range(450):
-        n1 = min(0.12 + 0.0008 * k, 0.6)
+    for k in range(700):
+        n1 = min(0.12 + 0.0008 * k, 0.65)
         out = plant.step((n1, 0.0), 2.0)
-        if opened_at is None and plant.delivery_valve_opening > 0.0:
-            opened_at = out.time_s
+        if first_flow is None and out.flow_m3_s > 0.0:
+            first_flow = out.time_s
+        if wide_open is None and plant.delivery_valve_opening == 1.0:
+            wide_open = out.time_s
         lowest = min(lowest, out.min_line_bar)
-    assert opened_at is not None and 100.0 < opened_at < 600.0
-    assert plant.delivery_valve_opening == 1.0
+    assert first_flow is not None and wide_open is not None and 100.0 < first_flow < wide_open
+    assert out.tank_pressure_bar == pytest.approx(CFG.pipeline.tank_pressure_bar)
     assert lowest >= CFG.limits.line_pressure_min_transient_bar + 0.3 - 1e-6
     assert not plant.cavitation_events
-    assert out.flow_m3_s > plant.close_flow_m3_s
+    assert out.flow_m3_s > 1.6 * plant.full_line_flow_m3_s
 
 
-def test_terminal_closes_on_low_flow_and_keeps_the_line_packed(operating_point):
-    # From steady operation NPS-1 alone ramps the flow down: below the flow that holds the line full
-    # (about 0.14 m3/s) the terminal closes over its stroke, the line stays full, the delivered flow
-    # goes to zero and stays there, and the pressures settle to a packed static line.
+def test_after_a_stop_the_sustaining_valve_keeps_the_line_from_draining(operating_point):
+    # Both stations trip from operation. With the valve left open onto the 1.5 bar tank (manual) the
+    # line keeps draining into the tank farm through the slack delivery section (about 0.08 m3/s after
+    # 20 min, docs/transient-model.md); the terminal's sustaining valve stops the outflow instead, and
+    # far less vapour is left in the line (column separation during the run-down itself is the trip's,
+    # not the valve's: the down-surges meet at the high points).
     speeds, q0 = operating_point
-    plant = MocPlant(CFG, q0, speeds)
-    assert 0.1 < plant.close_flow_m3_s < 0.2
-    plant.set_running(1, False)
-    closed_at = None
-    for k in range(1200):
-        n1 = max(speeds[0] - 0.0008 * k, 0.0)
-        out = plant.step((n1, 0.0), 2.0)
-        if closed_at is None and plant.delivery_valve_opening == 0.0:
-            closed_at = out.time_s
-    assert closed_at is not None
-    assert out.flow_m3_s == 0.0
-    assert not out.slack_line
-    assert out.min_line_bar >= CFG.limits.line_pressure_min_transient_bar
-    assert plant.pressure_envelope_bar()[1].min() > CFG.moc.vapour_pressure_bar
+    vapour, flow = {}, {}
+    for terminal in ("auto", "manual"):
+        plant = MocPlant(CFG, q0, speeds, terminal=terminal)
+        plant.set_running(0, False)
+        plant.set_running(1, False)
+        for _ in range(600):
+            out = plant.step(speeds, 2.0)
+        vapour[terminal] = plant.column_separation_summary()["open_vapour_m3"]
+        flow[terminal] = out.flow_m3_s
+        if terminal == "auto":
+            assert 0.1 < plant.full_line_flow_m3_s < 0.2
+            assert plant.delivery_valve_opening == 0.0
+    assert flow["auto"] == 0.0
+    assert flow["manual"] > 0.05
+    assert vapour["auto"] < 0.5 * vapour["manual"]
 
 
 def test_an_explicit_valve_command_hands_the_terminal_to_manual(operating_point):
@@ -328,6 +333,6 @@ def test_an_explicit_valve_command_hands_the_terminal_to_manual(operating_point)
     assert plant.terminal == "auto"
     plant.set_delivery_valve(False)
     assert plant.terminal == "manual" and plant.delivery_valve_opening == 0.0
-    for _ in range(200):  # the packing line pushes well above the opening pressure: nothing reopens it
+    for _ in range(200):  # the packing line pushes far above the set point: nothing reopens the valve
         plant.step(speeds, 2.0)
-    assert plant.delivery_valve_opening == 0.0
+    assert plant.outputs.flow_m3_s == 0.0
