@@ -11,9 +11,14 @@ constrained QP, fallback ladder, safety clamp) and replaces the model:
   offset-free disturbance), updated with the metered flow. The filter knows
   that what the stations did in the last 84 s (NPS-2) and 168 s (NPS-1) has
   not reached the meter yet, and that a friction change (the viscosity
-  jump) shows at the meter at once and keeps growing for a wave time.
-  A two-sided CUSUM on the innovation re-opens the covariance of g_d when a
-  real step arrives (as in the lumped design).
+  jump) shows at the meter at once and keeps growing for a wave time. With
+  ``pressure_measurements`` it also reads the station and route pressure
+  transmitters (each with a bias state): through the pump curves the
+  discharges carry the station flows with far less noise than the meter.
+  A two-sided CUSUM on the normalised update of g_d re-opens its covariance
+  along the state a step of the detected age would have produced, when a
+  real step arrives (the lumped design's idea, made consistent with the
+  wave states).
 - **prediction**: free response and step responses of the same model over
   H_p cycles (beyond the longest wave delay), for the meter flow and for
   every node pressure, so the pressure limits in the QP are the wave
@@ -113,15 +118,6 @@ class WaveKalman:
     def set_x(self, x: Array) -> None:
         ns = self.model.n_states
         self.z[:ns] = np.asarray(x, dtype=float) / self._d[:ns]
-
-    @property
-    def g_variance(self) -> float:
-        i = self.model.n_states - 1
-        return float(self.P[i, i])
-
-    def raise_g_variance(self, v: float) -> None:
-        i = self.model.n_states - 1
-        self.P[i, i] = max(self.P[i, i], v)
 
     def reset_bias(self, j: int, y_j: float, variance: float) -> None:
         """Bias of pressure channel ``j`` set so that the channel matches ``y_j`` now, uncorrelated, with ``variance``."""

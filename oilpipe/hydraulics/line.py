@@ -56,6 +56,8 @@ class Line:
         object.__setattr__(self, "station_index", idx)
         lo, hi = self.limits.line_pressure_min_from_km * 1e3, self.limits.line_pressure_min_to_km * 1e3
         object.__setattr__(self, "p_min_mask", (grid >= lo - 1e-6) & (grid <= hi + 1e-6))
+        lift = self.rho_g * (float(self.z_m[-1]) - float(self.z_m[0]))
+        object.__setattr__(self, "static_back_pressure_pa", (p.tank_pressure_bar - p.inlet_pressure_bar) * BAR + lift)
 
     @classmethod
     def from_config(cls, cfg) -> Line:  # cfg: PlantConfig
@@ -66,12 +68,8 @@ class Line:
     def rho_g(self) -> float:
         return self.pipeline.density_kg_m3 * G_M_S2
 
-    @property
-    def static_back_pressure_pa(self) -> float:
-        """Pressure the stations must overcome at zero flow: tank minus inlet plus lift. [Pa]"""
-        p = self.pipeline
-        lift = self.rho_g * (float(self.z_m[-1]) - float(self.z_m[0]))
-        return (p.tank_pressure_bar - p.inlet_pressure_bar) * BAR + lift
+    static_back_pressure_pa: float = field(init=False)
+    """Pressure the stations must overcome at zero flow: tank minus inlet plus lift. [Pa]"""
 
     def friction_gradient_pa_m(self, flow_m3_s: float, viscosity_m2_s: float) -> float:
         p = self.pipeline
