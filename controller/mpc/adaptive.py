@@ -86,10 +86,12 @@ class AdaptiveMpc:
 
     name = "mpc"
 
-    def __new__(cls, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
+    def __new__(cls, plant_config: PlantConfig | None = None, settings: AdaptiveMpcSettings | None = None,
+                cycle_s: float | None = None):
         # ``[adaptive.wave] enabled`` selects the wave design model (controller.mpc.wave_mpc): the
-        # same contract, for a plant whose meter sees the stations through pressure waves.
-        if cls is AdaptiveMpc and settings.wave.enabled:
+        # same contract, for a plant whose meter sees the stations through pressure waves. (The
+        # defaults keep copy and pickle, which call __new__ without arguments, working.)
+        if cls is AdaptiveMpc and settings is not None and settings.wave.enabled:
             from controller.mpc.wave_mpc import WaveMpc
 
             return WaveMpc(plant_config, settings, cycle_s)
