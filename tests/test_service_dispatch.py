@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import socket
 
 import pytest
 from asyncua import Client, ua
@@ -67,7 +68,12 @@ def test_a_dispatch_server_that_cannot_start_does_not_stop_control(procs, tmp_pa
     sc = write_scenario(tmp_path / "long.toml", "long", 86400.0)
     plant = procs.plant(sc)
     dispatch = tmp_path / "dispatch.toml"
-    dispatch.write_text(f'endpoint = "opc.tcp://127.0.0.1:{free_port()}/x"\n[security]\nallow_none_endpoint = true\n'
+    # The dispatch port is taken by another listener: the server cannot bind it.
+    squatter = socket.socket()
+    squatter.bind(("127.0.0.1", 0))
+    squatter.listen()
+    taken = squatter.getsockname()[1]
+    dispatch.write_text(f'endpoint = "opc.tcp://127.0.0.1:{taken}/x"\n[security]\nallow_none_endpoint = true\n'
                         f'trusted_dir = "{tmp_path / "empty"}"\ncertificate = "{tmp_path / "c.der"}"\n'
                         f'private_key = "{tmp_path / "k.pem"}"\nusers_file = "{tmp_path / "u.toml"}"\n'
                         f'[history]\nenabled = false\n')
@@ -80,3 +86,4 @@ def test_a_dispatch_server_that_cannot_start_does_not_stop_control(procs, tmp_pa
     alarms = [e for e in read_events(db, "alarm") if e["data"].get("alarm") == "dispatch"]
     assert alarms and alarms[0]["message"].startswith("dispatch server did not start")
     assert all(r["healthy"] for r in read_cycles(db))
+    squatter.close()

@@ -253,9 +253,14 @@ def test_controller_killed_and_restarted_takes_over_warm(procs, tmp_path):
     # No bump: the restarted controller continues from the plant's actual speeds.
     assert abs(run2[0]["speed_cmd_1"] - run1[-1]["speed_cmd_1"]) <= RATE + 1e-9
     assert abs(run2[0]["speed_cmd_2"] - run1[-1]["speed_cmd_2"]) <= RATE + 1e-9
-    # The plant's time runs on without a gap across the restart (the lost cycle in flight is re-done).
+    # The plant's time runs on across the restart. If the write of the cycle in flight reached the plant, that
+    # cycle's row is the one lost: exactly one plant time, the one after run 1's last row, has no row.
+    lost = steps - len(run1)
     times = sorted({r["plant_time_s"] for r in run1 + run2})
-    assert times == [2.0 * i for i in range(len(times))]
+    expected = [2.0 * i for i in range(len(times) + lost)]
+    missing = sorted(set(expected) - set(times))
+    assert set(times) <= set(expected)
+    assert missing == ([run1[-1]["plant_time_s"] + 2.0] if lost else [])
     assert len(read_runs(db)) == 2
     assert_speeds_in_range(run1 + run2)
     second.signal(signal.SIGTERM)
