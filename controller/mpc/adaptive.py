@@ -146,6 +146,7 @@ class AdaptiveMpc:
         self._cycles_since_relin = 0
         self._detectable = True
         self._commanding = False
+        self._restored: dict | None = None
 
     # ------------------------------------------------------------------ protocol
     def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
@@ -199,6 +200,59 @@ class AdaptiveMpc:
         self.last_diagnostics = self._diagnostics(obs, None, None, 0)
 
     # ------------------------------------------------------------------ observe
+    # ------------------------------------------------------------------ warm restart
+    STATE_VERSION = 1
+
+    def export_state(self) -> dict:
+        """What a warm restart needs to go on adapted: the identified viscosity and the disturbance estimate.
+
+        The design model and the filter's frame are rebuilt from these at the
+        plant's present point (the frame is the operating point of a setpoint),
+        so the state is small, JSON, and independent of the code's internals.
+        """
+        if self.kf is None or self.model is None:
+            return {}
+        return {
+            "version": self.STATE_VERSION,
+            "viscosity_estimate_m2_s": float(self._nu_hat),
+            "frame_setpoint_m3_s": self._frame_setpoint,
+            "disturbance_m3_s": float(self.kf.x[1]),
+            "disturbance_variance": float(self.kf.P[1, 1]),
+            "a_hat": float(self.rls.theta[0]) if self.rls is not None else None,
+        }
+
+    def restore_state(self, state: dict) -> None:
+        """Take a saved state; ``ValueError`` if it is not one this controller wrote (then it starts cold)."""
+        if not state:
+            return
+        if state.get("version") != self.STATE_VERSION:
+            raise ValueError(f"saved MPC state version {state.get('version')!r}, expected {self.STATE_VERSION}")
+        nu = float(state["viscosity_estimate_m2_s"])
+        f = self.settings.kalman.viscosity_plausible_factor
+        lo, hi = self._nu_nominal / f, self._nu_nominal * f
+        if not (math.isfinite(nu) and lo <= nu <= hi):
+            raise ValueError(f"saved viscosity estimate {nu} m2/s outside [{lo}, {hi}]")
+        d, var = float(state["disturbance_m3_s"]), float(state["disturbance_variance"])
+        if not (math.isfinite(d) and abs(d) < 1.0 and math.isfinite(var) and var > 0.0):
+            raise ValueError("saved disturbance estimate is not plausible")
+        self._nu_hat = self._nu_lin = nu
+        self._restored = dict(state)
+
+    def _apply_restored(self, setpoint: float) -> None:
+        """Once the operating frame of the saved setpoint is in place, put the saved disturbance back."""
+        st, self._restored = self._restored, None
+        frame = st.get("frame_setpoint_m3_s")
+        if frame is None or abs(float(frame) - setpoint) > 1e-9 or self.kf is None:
+            return  # another frame: the saved disturbance does not mean the same there
+        self.kf.x = np.array([float(self.kf.x[0]), float(st["disturbance_m3_s"])])
+        P = self.kf.P.copy()
+        P[1, 1] = float(st["disturbance_variance"])
+        P[0, 1] = P[1, 0] = 0.0
+        self.kf.P = P
+        a_hat = st.get("a_hat")
+        if a_hat is not None and self.rls is not None and math.isfinite(float(a_hat)):
+            self.rls.reset([float(a_hat)])
+
     def _flow_estimate(self) -> float:
         return float(self.model.flow_m3_s + self.kf.x[0])
 
@@ -332,6 +386,8 @@ class AdaptiveMpc:
                 self._nu_lin = self._nu_hat
                 self._reset_rls(self.model)
                 relin = "operating_point"
+                if self._restored is not None:
+                    self._apply_restored(setpoint)
             elif self._frame_setpoint is None or abs(setpoint - self._frame_setpoint) > 1e-9:
                 self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), self._speeds_last, True)
                 self._frame_setpoint = setpoint
