@@ -280,7 +280,7 @@ def replay_study_record(
     Analysis only (tests, benchmarks): the control path never imports the plant.
     """
     from oilpipe.signals import station_tag
-    from oilpipe.study import RunRecord
+    from oilpipe.study import RunRecord, record_row
     from oilpipe.tagcodec import float32_to_registers, registers_to_float32
     from oilpipe.tags import load_tag_table
     from plant_sim.plc import load_plc_config
@@ -310,33 +310,13 @@ def replay_study_record(
             same = (r.good == (m["quality"] in ("good", "stale"))) and (
                 not r.good or float(r.value) == float(m["value"]))
             mismatches += int(not same)
-        d = row["diagnostics"]
-        rec.rows.append({
-            "t_s": row["t_s"],
-            "flow_true_m3_s": out.flow_m3_s,
-            "flow_measured_m3_s": meas.get(row["id"], {}).get("flow_m3_s", {}).get("value", math.nan),
-            "setpoint_m3_s": row["setpoint_m3_s"],
-            "nps1_speed_cmd": row["speed_cmd_1"],
-            "nps2_speed_cmd": row["speed_cmd_2"],
-            "nps1_speed": out.speeds[0],
-            "nps2_speed": out.speeds[1],
-            "nps1_suction_bar": out.suction_bar[0],
-            "nps1_discharge_bar": out.discharge_bar[0],
-            "nps2_suction_bar": out.suction_bar[1],
-            "nps2_discharge_bar": out.discharge_bar[1],
-            "nps2_running": float(out.running[1] and out.speeds[1] > 0.0),
-            "min_line_bar": out.min_line_bar,
-            "max_pressure_bar": out.max_pressure_bar,
-            "viscosity_m2_s": out.viscosity_m2_s,
-            "flow_estimate_m3_s": row["flow_estimate_m3_s"],
-            "disturbance_estimate_m3_s": row["disturbance_estimate_m3_s"],
-            "a_hat": row["a_hat"],
-            "qp_status": str(d.get("qp_status", "") or ""),
-            "fallback_rung": row["fallback_rung"] if math.isfinite(row["fallback_rung"]) else 0.0,
-            "mode": row["mode"],
-            "status": row["status"],
-            "compute_ms": row["core_ms"],
-        })
+        d = dict(row["diagnostics"])
+        for key in ("flow_estimate_m3_s", "disturbance_estimate_m3_s", "a_hat", "fallback_rung"):
+            d[key] = row[key]
+        rec.rows.append(record_row(
+            row["t_s"], out, meas.get(row["id"], {}).get("flow_m3_s", {}).get("value"), row["setpoint_m3_s"],
+            (row["speed_cmd_1"], row["speed_cmd_2"]), d, row["mode"], row["status"], row["core_ms"],
+        ))
         if row["wrote"]:
             for k, n in enumerate(names):
                 commands[station_tag(n, "speed_setpoint")] = f32(row[f"speed_cmd_{k + 1}"])
