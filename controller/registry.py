@@ -7,7 +7,7 @@ from controller.pid import PidController
 from controller.safety import SpeedLimits
 from controller.settings import ControllerSettings
 from controller.split import SplitMap
-from oilpipe.config import PlantConfig
+from oilpipe.config import ConfigError, PlantConfig
 
 __all__ = ["CONTROLLER_NAMES", "make_operating_controller"]
 
@@ -26,7 +26,15 @@ def make_operating_controller(
         split = split or SplitMap(plant, settings.split.rule, settings.split.suction_margin_bar)
         return PidController(split, settings.pid, SpeedLimits(plant, cycle_s), setpoint_m3_s)
     if name == "mpc":
+        import qpsolvers
+
         from controller.mpc.adaptive import AdaptiveMpc
+
+        solver = settings.adaptive.mpc.solver
+        if solver not in qpsolvers.available_solvers:
+            raise ConfigError(
+                f"adaptive.mpc.solver = {solver!r}: not installed here; available: {', '.join(qpsolvers.available_solvers)}"
+            )
 
         return AdaptiveMpc(plant, settings.adaptive, cycle_s)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}")
