@@ -64,7 +64,7 @@ def test_kubernetes_manifests_validate_strictly():
 def _commands() -> list[list[str]]:
     cmds = []
     compose = yaml.safe_load((ROOT / "deploy" / "compose.yaml").read_text())
-    for name, svc in compose["services"].items():
+    for svc in compose["services"].values():
         if svc.get("image", "").startswith("oilpipe"):
             cmds.append(list(svc["command"]))
     for f in _resource_files():

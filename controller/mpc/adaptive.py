@@ -29,7 +29,6 @@ the reported disturbance is carried on continuously across frame changes.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,8 +47,9 @@ from controller.mpc.mpc import MpcSolution, TwoStationMpc
 from controller.mpc.qp import RiseLinearisation
 from controller.mpc.rls import RecursiveLeastSquares
 from controller.mpc.settings import AdaptiveMpcSettings
+from controller.mpc.step import command_step
 from controller.mpc.target import SteadyTarget, steady_target
-from controller.safety import SpeedLimits, clamp_speeds
+from controller.safety import SpeedLimits
 from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import Line
 from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
@@ -151,44 +151,17 @@ class AdaptiveMpc:
     # ------------------------------------------------------------------ protocol
     def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
         """One cycle in command: observe, target, QP, ladder, clamp."""
-        t0 = time.perf_counter()
-        if not self._commanding:
-            self.ladder.reset()
-            self.ladder.record_safe(applied)
-        self._commanding = True
-        obs = self._observe(pv, setpoint_m3_s, applied, operating=True)
-        fault = self._estimator_fault()
-        sol: MpcSolution | None = None
-        target: SteadyTarget | None = None
-        if not all(pv.running):
-            lad = self.ladder.handover(applied)
-        elif fault:
-            lad = self.ladder.failure(applied, estimator_fault=True)
-        else:
+
+        def solve(obs: _Observation):
             lin = RiseLinearisation.at(self.line, obs.speeds, self._flow_estimate())
             target = self._target(setpoint_m3_s, lin)
             m = self.model
             sol = self.mpc.solve(m, float(self.kf.x[0]), float(self.kf.x[1]), self._flow_estimate(), obs.speeds,
                                  applied, target.flow_m3_s - m.flow_m3_s, target.speeds, lin, self._bias)
-            self.last_solution = sol
-            lad = self.ladder.success(sol.plan, applied) if sol.ok else self.ladder.failure(applied)
-        out = clamp_speeds(lad.speeds, applied, self.limits, running=pv.running)
-        if lad.rung < 2:
-            self.ladder.record_safe(out)
-        if lad.rung == 3:
-            status = "handover_pid"
-        elif fault:
-            status = "estimator_fault"
-        elif lad.rung > 0:
-            status = "qp_failed"
-        elif self._unreachable:
-            status = "setpoint_unreachable"
-        else:
-            status = "ok"
-        diag = self._diagnostics(obs, sol, target, lad.rung)
-        diag["cycle_compute_ms"] = (time.perf_counter() - t0) * 1e3
-        self.last_diagnostics = diag
-        return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
+            return sol, target
+
+        return command_step(self, pv, setpoint_m3_s, applied,
+                            lambda: self._observe(pv, setpoint_m3_s, applied, operating=True), solve)
 
     def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
         """Follow the plant while another mode commands: estimates stay warm, the ladder starts afresh."""

@@ -38,7 +38,6 @@ there once the line is near its operating point.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,9 +61,10 @@ from controller.mpc.qp import (
     split_cost,
 )
 from controller.mpc.settings import AdaptiveMpcSettings
+from controller.mpc.step import command_step
 from controller.mpc.target import SteadyTarget, steady_target
 from controller.mpc.wave_model import WaveModel
-from controller.safety import SpeedLimits, clamp_speeds
+from controller.safety import SpeedLimits
 from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import Line
 from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
@@ -270,43 +270,13 @@ class WaveMpc:
 
     # ------------------------------------------------------------------ protocol
     def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
-        t0 = time.perf_counter()
-        if not self._commanding:
-            self.ladder.reset()
-            self.ladder.record_safe(applied)
-        self._commanding = True
-        obs = self._observe(pv, setpoint_m3_s, applied)
-        fault = self._estimator_fault()
-        sol: WaveSolution | None = None
-        target: SteadyTarget | None = None
-        if not all(pv.running):
-            lad = self.ladder.handover(applied)
-        elif fault:
-            lad = self.ladder.failure(applied, estimator_fault=True)
-        else:
+        def solve(obs):
             speeds = np.asarray(obs["speeds"], dtype=float)
             lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
             target = self._target(setpoint_m3_s, lin)
-            sol = self._solve(speeds, np.asarray(applied, dtype=float), target)
-            self.last_solution = sol
-            lad = self.ladder.success(sol.plan, applied) if sol.ok else self.ladder.failure(applied)
-        out = clamp_speeds(lad.speeds, applied, self.limits, running=pv.running)
-        if lad.rung < 2:
-            self.ladder.record_safe(out)
-        if lad.rung == 3:
-            status = "handover_pid"
-        elif fault:
-            status = "estimator_fault"
-        elif lad.rung > 0:
-            status = "qp_failed"
-        elif self._unreachable:
-            status = "setpoint_unreachable"
-        else:
-            status = "ok"
-        diag = self._diagnostics(obs, sol, target, lad.rung)
-        diag["cycle_compute_ms"] = (time.perf_counter() - t0) * 1e3
-        self.last_diagnostics = diag
-        return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
+            return self._solve(speeds, np.asarray(applied, dtype=float), target), target
+
+        return command_step(self, pv, setpoint_m3_s, applied, lambda: self._observe(pv, setpoint_m3_s, applied), solve)
 
     def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
         self._commanding = False
