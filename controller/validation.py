@@ -98,6 +98,14 @@ class Validator:
         fallback = tr.last_good if tr.last_good is not None else math.nan
         return fallback, reason
 
+    def _running(self, readings: dict) -> tuple[bool, bool]:
+        """The stations' run feedback where the PLCs report it; a station without it counts as running."""
+        out = []
+        for name in self._stations:
+            v = readings.get(station_tag(name, "running"))
+            out.append(True if v is None else bool(v))
+        return out[0], out[1]
+
     def last_good(self, name: str) -> float | None:
         tr = self._tracks.get(name)
         return tr.last_good if tr else None
@@ -120,6 +128,7 @@ class Validator:
             suction_bar=pair("suction_pressure_bar"),
             discharge_bar=pair("discharge_pressure_bar"),
             route_pressure_bar=tuple(values[r] for r in self._route),
+            running=self._running(readings),
             bad=frozenset(reasons),
         )
         return Verdict(pv=pv, reasons=reasons)
