@@ -47,8 +47,8 @@ from controller.mpc.mpc import MpcSolution, TwoStationMpc
 from controller.mpc.qp import RiseLinearisation
 from controller.mpc.rls import RecursiveLeastSquares
 from controller.mpc.settings import AdaptiveMpcSettings
-from controller.mpc.step import command_step
-from controller.mpc.target import SteadyTarget, steady_target
+from controller.mpc.step import command_step, target_step
+from controller.mpc.target import SteadyTarget
 from controller.safety import SpeedLimits
 from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import Line
@@ -520,29 +520,7 @@ class AdaptiveMpc:
         return self._ref_cache[2]
 
     def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
-        ms = self.settings.mpc
-        m = self.model
-        ref = self._reference_speeds(m.flow_m3_s)
-        t = steady_target(m, float(self.kf.x[1]), setpoint, ref, lin, self.pmap, self._speed_min, self._speed_max,
-                          self._bias, split_weight=ms.target_split_weight, flow_penalty=ms.target_flow_penalty,
-                          slack_penalty=ms.target_slack_penalty, slack_quadratic=ms.slack_quadratic,
-                          solver=ms.solver, tolerance=self.settings.ladder.solution_tolerance)
-        if not t.ok:
-            # Keep the last good target; without one, the operating point itself.
-            prev = self.last_target
-            t = prev if prev is not None and prev.ok else SteadyTarget(
-                False, t.status, m.speeds, m.flow_m3_s, m.flow_m3_s - setpoint, math.nan, t.solve_ms)
-        else:
-            self.last_target = t
-        short = abs(t.flow_error_m3_s) > ms.unreachable_tolerance_m3_s
-        # Hysteresis: a few cycles in a row raise or clear the status (noise near the boundary).
-        if short != self._unreachable:
-            self._unreachable_count += 1
-            if self._unreachable_count >= ms.unreachable_cycles:
-                self._unreachable, self._unreachable_count = short, 0
-        else:
-            self._unreachable_count = 0
-        return t
+        return target_step(self, self.model, float(self.kf.x[1]), setpoint, lin)
 
     # ------------------------------------------------------------------ report
     def _diagnostics(self, obs: _Observation, sol: MpcSolution | None, target: SteadyTarget | None,

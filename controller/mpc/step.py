@@ -7,14 +7,16 @@ every design, so they live here once.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any
 
 from controller.base import ControlOutput, ProcessValues
+from controller.mpc.target import SteadyTarget, steady_target
 from controller.safety import clamp_speeds
 
-__all__ = ["command_step", "ladder_status"]
+__all__ = ["command_step", "ladder_status", "target_step"]
 
 
 def ladder_status(rung: int, estimator_fault: bool, unreachable: bool) -> str:
@@ -64,3 +66,32 @@ def command_step(
     ctl.last_diagnostics = diag
     status = ladder_status(lad.rung, fault, ctl._unreachable)
     return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
+
+
+def target_step(ctl: Any, model: Any, disturbance: float, setpoint: float, lin: Any) -> SteadyTarget:
+    """This cycle's steady target in ``model``'s frame, and the setpoint-unreachable status with hysteresis.
+
+    A failed target keeps the last good one (without one, the operating point
+    itself); a few cycles in a row raise or clear "unreachable", so noise near
+    the boundary does not make it flicker.
+    """
+    ms = ctl.settings.mpc
+    ref = ctl._reference_speeds(model.flow_m3_s)
+    t = steady_target(model, disturbance, setpoint, ref, lin, ctl.pmap, ctl._speed_min, ctl._speed_max, ctl._bias,
+                      split_weight=ms.target_split_weight, flow_penalty=ms.target_flow_penalty,
+                      slack_penalty=ms.target_slack_penalty, slack_quadratic=ms.slack_quadratic,
+                      solver=ms.solver, tolerance=ctl.settings.ladder.solution_tolerance)
+    if not t.ok:
+        prev = ctl.last_target
+        t = prev if prev is not None and prev.ok else SteadyTarget(
+            False, t.status, model.speeds, model.flow_m3_s, model.flow_m3_s - setpoint, math.nan, t.solve_ms)
+    else:
+        ctl.last_target = t
+    short = abs(t.flow_error_m3_s) > ms.unreachable_tolerance_m3_s
+    if short != ctl._unreachable:
+        ctl._unreachable_count += 1
+        if ctl._unreachable_count >= ms.unreachable_cycles:
+            ctl._unreachable, ctl._unreachable_count = short, 0
+    else:
+        ctl._unreachable_count = 0
+    return t

@@ -61,8 +61,8 @@ from controller.mpc.qp import (
     split_cost,
 )
 from controller.mpc.settings import AdaptiveMpcSettings
-from controller.mpc.step import command_step
-from controller.mpc.target import SteadyTarget, steady_target
+from controller.mpc.step import command_step, target_step
+from controller.mpc.target import SteadyTarget
 from controller.mpc.wave_model import WaveModel
 from controller.safety import SpeedLimits
 from oilpipe.config import PlantConfig
@@ -656,28 +656,9 @@ class WaveMpc:
         return float(self.model.disturbance_gain * self.kf.x[-1])
 
     def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
-        ms = self.settings.mpc
         lm = self.lumped
         d = self._disturbance_flow() * (1.0 - lm.a)  # the lumped target's d: q_off = d / (1 - a)
-        ref = self._reference_speeds(lm.flow_m3_s)
-        t = steady_target(lm, d, setpoint, ref, lin, self.pmap, self._speed_min, self._speed_max, self._bias,
-                          split_weight=ms.target_split_weight, flow_penalty=ms.target_flow_penalty,
-                          slack_penalty=ms.target_slack_penalty, slack_quadratic=ms.slack_quadratic,
-                          solver=ms.solver, tolerance=self.settings.ladder.solution_tolerance)
-        if not t.ok:
-            prev = self.last_target
-            t = prev if prev is not None and prev.ok else SteadyTarget(
-                False, t.status, lm.speeds, lm.flow_m3_s, lm.flow_m3_s - setpoint, math.nan, t.solve_ms)
-        else:
-            self.last_target = t
-        short = abs(t.flow_error_m3_s) > ms.unreachable_tolerance_m3_s
-        if short != self._unreachable:
-            self._unreachable_count += 1
-            if self._unreachable_count >= ms.unreachable_cycles:
-                self._unreachable, self._unreachable_count = short, 0
-        else:
-            self._unreachable_count = 0
-        return t
+        return target_step(self, lm, d, setpoint, lin)
 
     # ------------------------------------------------------------------ QP
     def _free_operator(self, key) -> tuple[Array, Array]:
