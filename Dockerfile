@@ -3,13 +3,19 @@
 # Config, users and certificates are mounted at run time (/etc/oilpipe, /var/lib/oilpipe/pki),
 # never baked in.
 
-ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+# The base by digest (a tag moves): the manifest-list digest of python:3.11-slim-bookworm as recorded on
+# 2026-12-15 (not checkable on the build machine here, which reaches no container registry). To move it:
+#   docker buildx imagetools inspect python:3.11-slim-bookworm --format '{{json .Manifest.Digest}}'
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm@sha256:a83ba18aef0f865b1a4a611c2cf460fe446f2795673bbb9fe43be570439e3b39
 ARG OILPIPE_VERSION=0.1.0
 
 FROM ${PYTHON_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py MANIFEST.in README.md ./
+# config/ only for the wheel's package data (oilpipe/defaults: the built-in scenarios and defaults);
+# the final image reads its config from /etc/oilpipe, which stays empty until mounted.
+COPY config ./config
 COPY oilpipe ./oilpipe
 COPY controller ./controller
 COPY plant_sim ./plant_sim
@@ -37,9 +43,10 @@ RUN --mount=type=bind,from=build,source=/wheels,target=/wheels \
 USER 10001:10001
 WORKDIR /var/lib/oilpipe
 VOLUME ["/var/lib/oilpipe/data", "/var/lib/oilpipe/pki"]
-# 4840 dispatch OPC UA (controller), 5020 Modbus TCP and 4841 OPC UA (plant), 9100 metrics + health (controller)
-EXPOSE 4840 4841 5020 9100
+# 4840 dispatch OPC UA (controller), 5020 Modbus TCP and 4841 OPC UA (plant), 9108 metrics + health
+# (controller: [telemetry] port of config/service.toml, the HEALTHCHECK's port)
+EXPOSE 4840 4841 5020 9108
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
-    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:9100/healthz', timeout=2).status == 200 else 1)"]
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:9108/healthz', timeout=2).status == 200 else 1)"]
 ENTRYPOINT ["oilpipe"]
 CMD ["controller", "--config", "/etc/oilpipe/service.toml"]

@@ -1,22 +1,31 @@
-"""Benchmarks of the dispatch OPC UA server: cycle jitter with subscribed clients, monitored-item capacity.
+"""Benchmarks of the dispatch OPC UA server: publish cost and capacity, attacks on the real service.
 
-The server runs in this process exactly as in the service: a control core on
-the lumped plant, stepped on a monotonic 2 s deadline at real time, each
-cycle ``handle.publish`` and ``await server.publish(result)`` on the same
-event loop as the OPC UA server. The clients run in a separate process
-(asyncua, Basic256Sha256 SignAndEncrypt, signed in as a viewer), each with
-one subscription at a 1 s publishing interval::
+``jitter`` and ``capacity`` measure the dispatch server's own cost: the
+server runs in this process as in the dispatch process, with a control core
+on the lumped plant stepped on a monotonic 2 s deadline at real time on the
+same event loop, each cycle ``desk.publish`` and ``await
+server.publish(snapshot)``; the clients run in a separate process (asyncua,
+Basic256Sha256 SignAndEncrypt, signed in as a viewer), each with one
+subscription at a 1 s publishing interval. In the service the cycle is in
+another process and never waits for this cost.
+
+``attack`` and ``restart`` run the real processes (the plant at real time,
+``oilpipe controller`` with its dispatch process) and read the controller's
+historian and the plant's event log::
 
     .venv/bin/python bench/bench_dispatch.py jitter --clients 10 --duration 120
     .venv/bin/python bench/bench_dispatch.py capacity --levels 0,1000,2000,5000,10000,20000
-    .venv/bin/python bench/bench_dispatch.py            # both, shorter (about 5 minutes)
+    .venv/bin/python bench/bench_dispatch.py attack      # every attack at once: jitter, memory, operator sign-in
+    .venv/bin/python bench/bench_dispatch.py restart     # SIGKILL of the dispatch process: time until it is back
+    .venv/bin/python bench/bench_dispatch.py             # jitter and capacity, shorter (about 5 minutes)
 
-Figures: cycle start lag behind its deadline and cycle duration (core step
-+ dispatch publish), p50/p99/max; event-loop lag (a 20 ms sleeper's
-overshoot: how long any request waits); notifications the clients received
-per second. Each prints a JSON document and writes it to
-``out/bench-dispatch/<name>.json``. "The cycle suffers" is a p99 start lag
-or cycle duration above 100 ms, the service's publish budget.
+Figures: cycle start lag behind its deadline and cycle duration, p50/p99/max;
+event-loop lag (a 20 ms sleeper's overshoot); notifications per second; for
+``attack``: overruns, start jitter, station watchdog trips, the cycle and
+dispatch processes' resident memory, the operator's sign-in-and-write time
+during the attack; for ``restart``: the time from SIGKILL until the dispatch
+server is up again and until an operator's write is accepted. Each prints a
+JSON document and writes it to ``out/bench-dispatch/<name>.json``.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ import asyncio
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -48,6 +58,7 @@ from controller.core import ControlCore  # noqa: E402
 from controller.modes import Mode  # noqa: E402
 from controller.service.dispatch import DispatchServer  # noqa: E402
 from controller.service.dispatch_config import NAMESPACE_URI, load_dispatch_config  # noqa: E402
+from controller.service.dispatch_desk import OperatorDesk  # noqa: E402
 from controller.service.dispatch_users import UserRecord, hash_password, write_users  # noqa: E402
 from controller.service.handle import ControllerHandle  # noqa: E402
 from controller.settings import ControllerSettings  # noqa: E402
@@ -114,7 +125,7 @@ class Bench:
             "certificate": pki / "server.der", "private_key": pki / "server.pem", "trusted_dir": pki / "trusted",
             "crl_dir": pki / "crl", "rejected_dir": pki / "rejected", "users_file": pki / "users.toml"})
         hist = base.history.model_copy(update={"database": tmp / "history.sqlite"})
-        limits = base.limits.model_copy(update={"max_sessions": 200})
+        limits = base.limits.model_copy(update={"max_sessions": 200, "max_connections": 300})
         self.config = base.model_copy(update={"endpoint": f"opc.tcp://127.0.0.1:{port}/oilpipe/controller",
                                               "security": sec, "history": hist, "limits": limits})
         self.pki = pki
@@ -133,8 +144,14 @@ class Bench:
         self.plcs = StationPlcs(load_plc_config(), plant, tuple(out.running), tuple(out.speeds))
         self.sensors = Sensors(NoiseConfig(seed=11), measurement_names(plant.pipeline))
         self.handle = ControllerHandle(self.core)
-        self.server = DispatchServer(self.handle, plant, self.config)
         self.t = 0.0
+        self.events: list = []
+        self.desk = OperatorDesk(self.core, self.handle, plant, self.config, lambda: self.t, self.events.append)
+
+        async def request(doc: dict) -> dict:
+            return self.desk.execute(doc)
+
+        self.server = DispatchServer(request, plant, self.config, self.desk.static())
         self.out = self.plant.outputs
 
     async def step(self) -> float:
@@ -148,7 +165,9 @@ class Bench:
         self.out = step_with_plcs(self.plant, self.plcs, commands, self.cycle_s, self.nu)
         self.plcs.scan_interlocks(self.out.time_s, self.cycle_s, station_inputs(self.out))
         self.handle.publish(res, overrun=False)
-        await self.server.publish(res)
+        self.desk.publish(res, self.events)
+        self.events.clear()
+        await self.server.publish(self.desk.snapshot(self.handle.cycle_count, res))
         self.t += self.cycle_s
         return (time.perf_counter() - t0) * 1e3
 
@@ -296,6 +315,152 @@ async def _clients_main(spec: dict) -> None:
                       "notifications_per_s": round(got / max(elapsed, 1e-9), 1)}), flush=True)
 
 
+# ---------------------------------------------------------------------------- real processes: attack, restart
+def _service(tmp: Path, ps, dispatch_keys: str = ""):
+    """Plant (real time) and ``oilpipe controller`` with the dispatch process, as in the isolation test."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_service_support import (
+        dispatch_files,
+        free_port,
+        read_plant,
+        service_toml,
+        wait_until,
+        write_scenario,
+    )
+
+    from controller.service.historian import read_events
+
+    events = tmp / "plant-events.jsonl"
+    plant = ps.plant(write_scenario(tmp / "steady.toml", "steady", 86400.0), lockstep=False, time_scale=1.0,
+                     event_log=events)
+    endpoint = f"opc.tcp://127.0.0.1:{free_port()}/oilpipe/controller"
+    dispatch, pki = dispatch_files(tmp, endpoint)
+    cfg = service_toml(tmp / "service.toml", tmp, plant.modbus_port, lockstep=False, time_scale=1.0,
+                       timeout_s=0.25, retries=0, reconnect_max_s=0.8)
+    cfg.write_text(cfg.read_text() + f'\n[dispatch]\nenabled = true\nconfig = "{dispatch}"\n{dispatch_keys}\n')
+    ctl = ps.controller(cfg, "--controller", "mpc", "--log-level", "WARNING")
+    db = tmp / "historian.sqlite"
+    wait_until(lambda: [e for e in read_events(db, "dispatch") if e["data"].get("dispatch") == "up"], 120, 0.2,
+               "the dispatch server up")
+    wait_until(lambda: not (s := read_plant(plant.modbus_port))["nps1_local_mode"] and not s["nps2_local_mode"],
+               120, 0.2, "the stations in remote")
+    return plant, ctl, db, endpoint, pki, events
+
+
+async def _operator_write(endpoint: str, pki, value: float) -> float:
+    """Seconds from the first attempt until the operator (127.0.0.1) has signed in and written the setpoint."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_service_isolation import operator_writes
+
+    t0 = time.monotonic()
+    await operator_writes(endpoint, pki, value)
+    return time.monotonic() - t0
+
+
+def _window(db: Path, wall0: float, wall1: float) -> dict:
+    from controller.service.historian import read_cycles
+
+    rows = [r for r in read_cycles(db) if wall0 <= r["wall_time"] <= wall1]
+    return {"cycles": len(rows), "overruns": int(sum(r["overrun"] for r in rows)),
+            "unhealthy": int(sum(1 - r["healthy"] for r in rows)),
+            "start_jitter_ms": pct([r["start_lag_ms"] for r in rows]),
+            "cycle_stages_ms": {k: pct([r[k] for r in rows]) for k in ("read_ms", "compute_ms", "write_ms",
+                                                                      "publish_ms", "record_ms")}}
+
+
+def run_attack(args) -> dict:
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_service_support import (
+        ProcessSet,
+        attack_report,
+        attack_spec,
+        http_get,
+        metric,
+        plant_events,
+        rss_bytes,
+        start_attack,
+    )
+
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        ps = ProcessSet(tmp)
+        try:
+            plant, ctl, db, endpoint, pki, events = _service(tmp, ps)
+            pid, mport = ctl.popen.pid, ctl.info["metrics"]["port"]
+            time.sleep(args.baseline)
+            t_base = time.time()
+            base = _window(db, t_base - args.baseline, t_base)
+            local0 = len(plant_events(events, "local_mode"))
+            rss0 = rss_bytes(pid)
+            drss0 = metric(http_get(mport, "/metrics")[1], "oilpipe_dispatch_process_resident_memory_bytes")
+            wall0 = time.time()
+            attack = start_attack(attack_spec(endpoint, pki, login_s=args.login_s), tmp / "attack.err")
+            signins = []
+            while attack.poll() is None and len(signins) < args.operator_samples:
+                time.sleep(args.operator_every)
+                if attack.poll() is None:
+                    signins.append(round(asyncio.run(_operator_write(endpoint, pki, 0.55 + 0.001 * len(signins))), 3))
+            report = attack_report(attack, 900)
+            wall1 = time.time()
+            rss1 = rss_bytes(pid)
+            code, text = http_get(mport, "/metrics")
+            doc = {
+                "machine": machine(), "controller": "mpc", "time_scale": 1.0, "attack": report,
+                "attack_wall_s": round(wall1 - wall0, 1), "baseline": base, "during_attack": _window(db, wall0, wall1),
+                "station_watchdog_trips": len(plant_events(events, "local_mode")) - local0,
+                "cycle_process_rss_mib": {"before": round(rss0 / 2**20, 1), "after": round(rss1 / 2**20, 1),
+                                          "growth": round((rss1 - rss0) / 2**20, 2)},
+                "dispatch_process_rss_mib": {
+                    "before": round(drss0 / 2**20, 1),
+                    "after": round(metric(text, "oilpipe_dispatch_process_resident_memory_bytes") / 2**20, 1)},
+                "operator_signin_and_write_s": {"samples": signins, "max": max(signins) if signins else None},
+                "refused": {line.split("{")[1].split("}")[0]: float(line.split()[-1]) for line in text.splitlines()
+                            if line.startswith("oilpipe_dispatch_connections_refused_total{")},
+                "logins": {line.split("{")[1].split("}")[0]: float(line.split()[-1]) for line in text.splitlines()
+                           if line.startswith("oilpipe_dispatch_logins_total{")},
+            }
+        finally:
+            ps.close()
+    return doc
+
+
+def run_restart(args) -> dict:
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_service_support import ProcessSet, plant_events, wait_until
+
+    from controller.service.historian import read_events
+
+    samples = []
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        ps = ProcessSet(tmp)
+        try:
+            # Kills further apart than stable_after_s: each restart after the first delay (restart_min_s).
+            plant, ctl, db, endpoint, pki, events = _service(tmp, ps, f"stable_after_s = {args.pause / 2:g}")
+            local0 = len(plant_events(events, "local_mode"))
+            wall0 = time.time()
+            def ups() -> list[dict]:
+                return [e for e in read_events(db, "dispatch") if e["data"].get("dispatch") == "up"]
+
+            for k in range(args.kills):
+                n_before = len(ups())
+                old = ups()[-1]["data"]["dispatch_pid"]
+                t0 = time.monotonic()
+                os.kill(old, signal.SIGKILL)
+                wait_until(lambda n=n_before: len(ups()) > n, 120, 0.05, "the dispatch server back")
+                up_s = time.monotonic() - t0
+                asyncio.run(_operator_write(endpoint, pki, 0.55 + 0.001 * k))
+                samples.append({"server_up_s": round(up_s, 2), "operator_write_s": round(time.monotonic() - t0, 2)})
+                time.sleep(args.pause)
+            doc = {"machine": machine(), "kills": samples, "max_server_up_s": max(s["server_up_s"] for s in samples),
+                   "max_operator_write_s": max(s["operator_write_s"] for s in samples),
+                   "station_watchdog_trips": len(plant_events(events, "local_mode")) - local0,
+                   "cycles_meanwhile": _window(db, wall0, time.time())}
+        finally:
+            ps.close()
+    return doc
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv and argv[0] == "_clients":
@@ -313,13 +478,26 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--all-levels", action="store_true", help="go on past the first level that suffers")
     for q in (j, c):
         q.add_argument("--controller", choices=("pid", "mpc"), default="pid")
+    a = sub.add_parser("attack", help="every attack of issue 13 at once on the real service, real time")
+    a.add_argument("--baseline", type=float, default=30.0, help="cycles measured before the attack [s]")
+    a.add_argument("--login-s", type=float, default=20.0, help="the 300 failed logins are spread over [s]")
+    a.add_argument("--operator-every", type=float, default=3.0, help="an operator sign-in and write every [s]")
+    a.add_argument("--operator-samples", type=int, default=6)
+    r = sub.add_parser("restart", help="the dispatch process killed with SIGKILL: time until it is back")
+    r.add_argument("--kills", type=int, default=5)
+    r.add_argument("--pause", type=float, default=8.0, help="between a restart and the next kill [s]")
     args = p.parse_args(argv)
     OUT.mkdir(parents=True, exist_ok=True)
     todo = [args.what] if args.what else ["jitter", "capacity"]
     for what in todo:
         if args.what is None:  # the default run of `oilpipe bench dispatch`: shorter
             args = p.parse_args([what, "--duration", "40" if what == "jitter" else "20"])
-        doc = asyncio.run(run_jitter(args) if what == "jitter" else run_capacity(args))
+        if what == "attack":
+            doc = run_attack(args)
+        elif what == "restart":
+            doc = run_restart(args)
+        else:
+            doc = asyncio.run(run_jitter(args) if what == "jitter" else run_capacity(args))
         (OUT / f"{what}.json").write_text(json.dumps(doc, indent=2))
         print(json.dumps(doc, indent=2))
     return 0

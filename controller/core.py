@@ -11,10 +11,14 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from controller.base import OperatingController, ProcessValues
+from controller.lineup import LineupAnalysis
+from controller.lineup_plan import LineupPlanner
 from controller.modes import Mode, ModeMachine, Transition
+from controller.mpc.design_model import viscosity_from_balance
 from controller.pid import PidController
 from controller.registry import make_operating_controller
 from controller.safety import SpeedLimits, clamp_speeds
@@ -31,6 +35,16 @@ __all__ = ["CycleResult", "ControlCore"]
 log = logging.getLogger(__name__)
 
 FLOW_TAG = "flow_m3_s"
+VISCOSITY_FILTER_S = 120.0
+"""Low-pass of the core's viscosity estimate. [s]"""
+VISCOSITY_STEADY_M3_S2 = 2e-4
+"""The balance says something about the viscosity only while the flow hardly accelerates. [m^3/s^2]"""
+VISCOSITY_SAMPLE_LOG = math.log(1.5)
+VISCOSITY_WARMUP_SAMPLES = 15
+"""Steady samples in the viscosity estimate before a line-up is decided on it."""
+RETURN_AFTER_CHANGE_S = 300.0
+"""After a change back to every station, the MPC takes over once the flow is in the band, or after this. [s]"""
+"""One sample of the balance moves the estimate as if it said at most 1.5 times (or 1/1.5) the estimate."""
 _PHASE: dict[Mode, Phase] = {Mode.STARTING: "starting", Mode.STOPPING: "stopping", Mode.STOPPED: "stopping"}
 """The safety layer's phase in each mode; every other mode is operation."""
 
@@ -88,6 +102,14 @@ class ControlCore:
         )
         self.validator = Validator(plant.pipeline, settings.validation, dict(ranges or {}), cycle_s)
         self.safety = SafetyLayer(plant, settings.safety, cycle_s)
+        self.lineups = LineupAnalysis(plant, settings.split.suction_margin_bar, settings.lineup.pressure_margin_bar)
+        self.planner = LineupPlanner(self.lineups, self.split, settings.lineup)
+        self.viscosity_m2_s = plant.pipeline.viscosity_m2_s
+        self._nu_samples = 0
+        self._restart_pending = False
+        """Steady samples in the viscosity estimate: its first ones are averaged, then low-passed."""
+        self._change_done_t: float | None = None
+        """The line's viscosity from the steady balance of the reconciled flow and the speeds. [m^2/s]"""
         self.modes = ModeMachine()
         self.op = _OperatorState(setpoint_m3_s=setpoint_m3_s)
         self.applied: tuple[float, ...] = (0.0, 0.0)
@@ -102,15 +124,24 @@ class ControlCore:
         self._was_running: tuple[bool, ...] | None = None
         self.lost: set[int] = set()
         """Stations that stopped without a command (trip, local stop): not commanded again until a start."""
+        self._stop_running: tuple[bool, ...] = tuple(True for _ in plant.pipeline.stations)
+        self._track_all = False
+        self._available: tuple[int, ...] = tuple(range(len(plant.pipeline.stations)))
 
     # Operator side -----------------------------------------------------
     def command(self, command: str, t_s: float, user: str = "operator") -> Transition:
         """Operator command (start, stop, auto, manual, fallback); PermissionError if not allowed now."""
+        if command == "auto" and self.planner.partial and self.operating is not self.pid:
+            raise PermissionError(f"'auto' needs every station running; the line runs on {self.planner.name()}")
         tr = self.modes.request(command, t_s, user)
         self._pending.append(tr)
         if command == "start":
             self.lost.clear()
-            self._plan = startup_plan(self.split, self.op.setpoint_m3_s, self.startup_s, self.settings.startup)
+            self.planner.reset()
+            head_alone = self.planner.start_lineup(self.op.setpoint_m3_s, self.viscosity_m2_s)
+            self.pid.set_map(self.planner.map, self.op.setpoint_m3_s)
+            self._plan = startup_plan(self.split, self.op.setpoint_m3_s, self.startup_s, self.settings.startup,
+                                      head_alone=self.planner.map if head_alone else None)
             self._plan_t0 = t_s
             self.run = (True, False)
         elif command == "stop":
@@ -123,8 +154,11 @@ class ControlCore:
         q = self.validator.last_good(FLOW_TAG)
         if q is None:
             q = self.split.flow_for_speeds(self.applied)
-        self._plan = stop_plan(self.split, self.applied, q, self.settings.startup.stop_duration_s, self.settings.startup)
+        self._plan = stop_plan(self.split, self.applied, q, self.settings.startup.stop_duration_s, self.settings.startup,
+                               self.viscosity_m2_s)
         self._plan_t0 = t_s
+        self._stop_running = tuple(self.run)  # a stop never starts a station that was not running
+        self.planner.change = None
 
     def _check_stations(self, readings: dict, running: tuple[bool, ...], t_s: float) -> None:
         """Reconcile what is commanded with what the stations do: an uncommanded stop is accepted, never fought.
@@ -152,12 +186,87 @@ class ControlCore:
         self._was_running = running
         if not stopped:
             return
-        self.run = tuple(r and k not in self.lost for k, r in enumerate(self.run))
-        tr = self.modes.protective_stop("station " + "; ".join(stopped), t_s)
+        starved = self._starved_stations(readings)
+        self.run = tuple(r and k not in self.lost and k not in starved for k, r in enumerate(self.run))
+        what = "station " + "; ".join(stopped)
+        if starved:
+            # Its suction collapses with the rise upstream gone, whatever its own speed: stopped at once (a
+            # ramp would run it below its minimum suction for the cycles the ramp takes).
+            what += "; " + ", ".join(names[k] for k in sorted(starved)) + " stopped: its suction falls below its minimum"
+        if self.modes.mode in (Mode.AUTO, Mode.FALLBACK, Mode.MANUAL):
+            remaining = tuple(k for k in self.planner.lineup if k not in self.lost and k not in starved)
+            rng = self.planner.after_stop(remaining, self.viscosity_m2_s)
+            if rng is not None:
+                # The others go on: the PID on the new line-up's map (the MPC's design needs every station).
+                self.pid.set_map(self.planner.map, self.op.setpoint_m3_s, self.applied)
+                reason = (f"{what}: running on {rng.name} ({rng.flow_min_m3_s:.3f}-{rng.flow_max_m3_s:.3f} m3/s)")
+                log.warning(reason)
+                self._lineup_handover(reason, t_s)
+                return
+        tr = self.modes.protective_stop(what, t_s)
         if tr:
             log.warning("%s: controlled stop", tr.reason)
             self._pending.append(tr)
             self._begin_stop(t_s)
+
+    def _starved_stations(self, readings: dict) -> set[int]:
+        """Running stations whose steady suction at the present flow, with the stations that stopped adding
+        nothing, lies below their minimum: they cannot go on, at any speed of their own."""
+        line = self.split.line
+        p = self.plant.pipeline
+        q = self.validator.last_good(FLOW_TAG)
+        if q is None:
+            q = self.split.flow_for_speeds(self.applied)
+        q = max(float(q), 0.0)
+        grad = line.friction_gradient_pa_m(q, self.viscosity_m2_s) if q > 0.0 else 0.0
+        rises = [max(r, 0.0) for r in line.station_rises_pa(  # a stopped station's bypass adds nothing
+            tuple(n if self.run[k] and k not in self.lost else 0.0 for k, n in enumerate(self.applied)), q)]
+        out: set[int] = set()
+        for k, st in enumerate(p.stations):
+            if not self.run[k] or k in self.lost or st.suction_pressure_min_bar is None:
+                continue
+            i = line.station_index[k]
+            upstream = sum(rises[j] for j in range(k) if self.run[j] and j not in self.lost and j not in out)
+            suction_bar = (p.inlet_pressure_bar * 1e5 + upstream - grad * line.x_m[i]
+                           - line.rho_g * (line.z_m[i] - line.z_m[0])) / 1e5
+            if suction_bar < st.suction_pressure_min_bar:
+                out.add(k)
+        return out
+
+    def apply_lineup(self, t_s: float, user: str = "operator", lineup: Sequence[str] | None = None) -> str:
+        """An operator applies a line-up (the advised one by default, or the stations named): the planned
+        change starts now. Returns its description; PermissionError when it cannot start."""
+        if self.modes.mode not in (Mode.AUTO, Mode.FALLBACK):
+            raise PermissionError(f"a line-up change needs the line in operation (now {self.modes.mode})")
+        if self.planner.change is not None:
+            raise PermissionError(f"a line-up change is in progress: {self.planner.change.reason}")
+        names = [s.name for s in self.plant.pipeline.stations]
+        if lineup is None:
+            if self.planner.advice is None:
+                raise PermissionError("no line-up is advised: the running one holds the setpoint")
+            target = self.planner.advice
+        else:
+            unknown = [n for n in lineup if n not in names]
+            if unknown or not lineup:
+                raise PermissionError(f"unknown stations {unknown}: the line has {', '.join(names)}")
+            target = tuple(sorted(names.index(n) for n in set(lineup)))
+        if target == self.planner.lineup:
+            raise PermissionError(f"the line runs on {self.planner.name()} already")
+        unavailable = [names[k] for k in target if k not in self._available]
+        if unavailable:
+            raise PermissionError(f"{', '.join(unavailable)} cannot run now (tripped or stopped locally)")
+        flow = self.validator.last_good(FLOW_TAG)
+        if flow is None:
+            raise PermissionError("no credible flow to plan the change from")
+        change = self.planner.start_change(target, flow, self.viscosity_m2_s, t_s, f"applied by {user}",
+                                           self.op.setpoint_m3_s)
+        if change is None:
+            raise PermissionError(f"{self.planner.name(target)} holds no flow within the limits now "
+                                  f"({self.planner.ranges_text(self.viscosity_m2_s)})")
+        self.lost -= set(change.target)
+        log.warning("line-up change: %s", change.reason)
+        self._lineup_handover(f"line-up change: {change.reason}", t_s)
+        return change.reason
 
     def set_setpoint(self, flow_m3_s: float) -> None:
         lim = self.plant.limits
@@ -195,15 +304,35 @@ class ControlCore:
         self.applied = tuple(float(v) for v in speeds)
         self.run = tuple(bool(r) for r in running)
         self._was_running = self.run
-        self._pending.append(self.modes.force(mode, t_s, "take over"))
+        lineup = tuple(k for k, r in enumerate(self.run) if r)
+        reason = "take over"
+        if lineup and lineup != self.planner.full:
+            # Taking over a line that runs on part of its stations: that line-up, the PID on its map.
+            self.planner.after_stop(lineup, self.viscosity_m2_s)
+            self.pid.set_map(self.planner.map, self.op.setpoint_m3_s)
+            if mode == Mode.AUTO and self.operating is not self.pid:
+                mode = Mode.FALLBACK
+                reason = f"take over: running on {self.planner.name()}, the MPC's design needs every station"
+        self._pending.append(self.modes.force(mode, t_s, reason))
+        self._track_all = True  # the first cycle's controller starts from these speeds, not from its own map
+        if mode == Mode.FALLBACK and self.modes.fallback_kind == "":
+            self.modes.fallback_kind = "pid"
 
     # The cycle ------------------------------------------------------------
     def step(self, readings: dict[str, float | None], t_s: float) -> CycleResult:
         t0 = time.perf_counter()
         verdict = self.validator.validate(readings, t_s)
         pv = verdict.pv
-        self._check_stations(readings, pv.running, t_s)
+        try:
+            self._check_stations(readings, pv.running, t_s)
+        except Exception as exc:  # a planning fault must not stop the cycle: hold what is applied
+            log.exception("station check failed at t=%.1f s", t_s)
+            self._fall_back("hold", f"station check fault: {exc}", t_s)
         sp = self.op.setpoint_m3_s
+        if self._track_all and pv.flow_ok:
+            self._track_all = False
+            self._in_command = None
+            self._track_others(pv, sp, {})
         diagnostics: dict[str, float | str | bool] = {}
         status = "ok"
         try:
@@ -213,16 +342,26 @@ class ControlCore:
             self._fall_back("hold", f"controller exception: {exc}", t_s)
             proposal, status = self.applied, "controller_exception"
         mode = self.modes.mode
-        allow_low = mode in (Mode.STARTING, Mode.STOPPING, Mode.STOPPED)
+        allow_low = mode in (Mode.STARTING, Mode.STOPPING, Mode.STOPPED) or self.planner.change is not None
         # Range, rate and the pressure-rate share first, then the model's envelope: the last word.
         boxed = clamp_speeds(proposal, self.applied, self.limits, self.run, allow_below_min=allow_low)
         line = self.safety.observe(verdict.reconciliation, verdict.values, pv.bad, pv.speeds, pv.running, t_s)
+        try:
+            self._estimate_viscosity(line, pv)
+            if self.planner.refresh(self.viscosity_m2_s):
+                self.pid.set_map(self.planner.map, sp, self.applied)
+            self._plan_lineup(pv, readings, t_s, unreachable=status == "setpoint_unreachable")
+        except Exception:  # the line-up advice is never worth a cycle
+            log.exception("line-up planning failed at t=%.1f s", t_s)
         decision = self.safety.enforce(boxed, self.applied, self.run, line,
                                        phase=_PHASE.get(mode, "operation"),
                                        allow_below_min=allow_low)
         self.applied = decision.speeds
         diagnostics = dict(diagnostics)
         diagnostics.update(self._safety_diagnostics(verdict, decision))
+        diagnostics.update(self._lineup_diagnostics())
+        diagnostics.update(self._station_diagnostics(readings))
+        diagnostics["fallback_reason"] = self.modes.reason if self.modes.mode == Mode.FALLBACK else ""
         try:
             self._track_others(pv, sp, diagnostics)
         except Exception:  # a tracking fault costs the next bumpless take-over, never the cycle
@@ -294,11 +433,16 @@ class ControlCore:
             if self._plan is None:
                 raise RuntimeError(f"{mode} without a speed plan")
             tau = t_s - self._plan_t0
-            self.run = tuple(r and k not in self.lost for k, r in enumerate((True, self._plan.nps2_running(tau))))
+            planned = (True, self._plan.nps2_running(tau))
+            if mode == Mode.STOPPING:
+                planned = tuple(p and was for p, was in zip(planned, self._stop_running, strict=True))
+            self.run = tuple(r and k not in self.lost for k, r in enumerate(planned))
             if tau >= self._plan.duration_s:
                 flow_ok = pv.flow_ok and pv.flow_m3_s < self.settings.startup.stopped_flow_m3_s
                 if mode == Mode.STARTING or flow_ok or tau >= 2 * self._plan.duration_s:
-                    tr = self.modes.sequence_done(t_s)
+                    partial = mode == Mode.STARTING and self.planner.partial and self.operating is not self.pid
+                    tr = self.modes.sequence_done(t_s, f"running on {self.planner.name()}, the MPC's design "
+                                                       "needs every station" if partial else None)
                     if tr:
                         self._pending.append(tr)
                     if mode == Mode.STOPPING:
@@ -306,6 +450,8 @@ class ControlCore:
             return self._plan.speeds(tau), "ok", diagnostics
         if mode == Mode.MANUAL:
             return self.op.manual_speeds or applied, "ok", diagnostics
+        if self.planner.change is not None:
+            return self._change_step(t_s), "lineup_change", diagnostics
         if mode == Mode.AUTO:
             if sick:
                 self._fall_back("pid" if pv.flow_ok else "hold", sick, t_s)
@@ -331,7 +477,15 @@ class ControlCore:
             if sick is None:
                 self._healthy += 1
                 limit = self.settings.modes.auto_return_healthy_cycles
-                if limit is not None and self._healthy >= limit:
+                if self._restart_pending and self._change_done_t is not None and (
+                        abs(pv.flow_m3_s - sp) <= 0.02 * sp or t_s - self._change_done_t >= RETURN_AFTER_CHANGE_S):
+                    self._restart_pending = False
+                    restart = getattr(self.operating, "restart", None)
+                    if restart is not None:
+                        restart()
+                    self._healthy = 0  # the healthy cycles before the return count from the fresh start
+                if limit is not None and self._healthy >= limit and not self._restart_pending and not (
+                        self.planner.partial and self.operating is not self.pid):
                     tr = self.modes.recover(t_s)
                     if tr:
                         self._pending.append(tr)
@@ -339,6 +493,100 @@ class ControlCore:
                 self._healthy = 0
             return out.speeds, out.status, diagnostics
         raise AssertionError(f"unhandled mode {mode}")
+
+    def _change_step(self, t_s: float) -> tuple[float, ...]:
+        """The line-up change in progress: its planned speeds and run commands; the new map when it is done."""
+        planner = self.planner
+        speeds, run = planner.change_speeds(t_s)
+        self.run = tuple(r and k not in self.lost for k, r in enumerate(run))
+        if planner.change is not None and planner.change.done(t_s):
+            target = planner.finish_change(self.viscosity_m2_s)
+            self.pid.set_map(planner.map, self.op.setpoint_m3_s)
+            # The MPC's design needs every station: it tracked a line it has no model of, so it starts afresh,
+            # once the flow has settled in the band (a filter started in the change's transient would judge
+            # the transient a fault).
+            self._restart_pending = not planner.partial and self.operating is not self.pid
+            self.run = tuple(k in target and k not in self.lost for k in range(len(self.run)))
+            log.info("line-up change done: running on %s", planner.name())
+            self._change_done_t = t_s
+            self._pending.append(Transition(t_s, self.modes.mode, self.modes.mode,
+                                            f"line-up change done: running on {planner.name()}", "controller"))
+        return speeds
+
+    def _plan_lineup(self, pv: ProcessValues, readings: dict, t_s: float, unreachable: bool = False) -> None:
+        """In operation: advise (or change to) the line-up that holds the setpoint, once it has left the range
+        (or the controller in command cannot reach it on this line-up: the viscosity estimate lags a change
+        of the oil, the controller does not)."""
+        if self.modes.mode not in (Mode.AUTO, Mode.FALLBACK) or not pv.flow_ok:
+            return
+        if self._nu_samples < VISCOSITY_WARMUP_SAMPLES:
+            return  # the ranges are the oil's: not decided on the datasheet's viscosity
+        names = [s.name for s in self.plant.pipeline.stations]
+        available = tuple(k for k, n in enumerate(names)
+                          if not readings.get(station_tag(n, "tripped")) and not readings.get(
+                              station_tag(n, "stopped_locally")))
+        self._available = available
+        # A change follows a setpoint outside the range at once; a controller that cannot reach it inside the
+        # range only some time after the last change (else two line-ups at their edges hand the line back
+        # and forth).
+        dwell = self._change_done_t is not None and t_s - self._change_done_t < self.settings.lineup.dwell_s
+        change = self.planner.check(self.op.setpoint_m3_s, self.viscosity_m2_s, available, pv.flow_m3_s, t_s,
+                                    unreachable=unreachable and not dwell)
+        if change is not None:
+            # Lost stations may run again once they are free: the change starts them deliberately.
+            self.lost -= set(change.target)
+            log.warning("line-up change: %s", change.reason)
+            self._lineup_handover(f"line-up change: {change.reason}", t_s)
+
+    def _lineup_handover(self, reason: str, t_s: float) -> None:
+        """A line-up decision: the MPC (designed on every station) hands over to the PID; where the PID is
+        in command already (or Manual), the decision is recorded as a transition to the same mode."""
+        mode = self.modes.mode
+        if mode == Mode.AUTO and self.operating is not self.pid:
+            self._fall_back("pid", reason, t_s)
+        else:
+            self._pending.append(Transition(t_s, mode, mode, reason, "controller"))
+
+    def _estimate_viscosity(self, line, pv: ProcessValues) -> None:
+        """The steady balance at the reconciled flow and the measured speeds, low-passed; only near steady."""
+        rec = line.rec if line is not None else None
+        if rec is None or not rec.determinate or not all(pv.running[k] for k in self.planner.lineup):
+            return
+        if abs(self.safety.acceleration_m3_s2) > VISCOSITY_STEADY_M3_S2:
+            return
+        nu = viscosity_from_balance(self.split.line, rec.flow_m3_s, pv.speeds)
+        if nu is None or not math.isfinite(nu) or nu <= 0.0:
+            return
+        # In logs, each sample's pull bounded: near the rough-pipe limit one noisy flow gives any viscosity.
+        step = min(max(math.log(nu / self.viscosity_m2_s), -VISCOSITY_SAMPLE_LOG), VISCOSITY_SAMPLE_LOG)
+        self._nu_samples += 1
+        # The first samples averaged (the datasheet's oil is only a guess), then the slow low-pass.
+        g = max(self.cycle_s / (VISCOSITY_FILTER_S + self.cycle_s), 1.0 / self._nu_samples)
+        self.viscosity_m2_s *= math.exp(g * step)
+
+    def _station_diagnostics(self, readings: dict) -> dict[str, str]:
+        """Each station's state as its PLC reports it (``nps1_state``: running, stopped, tripped,
+        stopped_locally, local_mode), for the records and the operators."""
+        out = {}
+        for st in self.plant.pipeline.stations:
+            state = "running" if readings.get(station_tag(st.name, "running")) else "stopped"
+            for role in ("local_mode", "stopped_locally", "tripped"):  # the last set one wins: a trip above all
+                if readings.get(station_tag(st.name, role)):
+                    state = role
+            out[f"{st.name.lower()}_state"] = state
+        return out
+
+    def _lineup_diagnostics(self) -> dict[str, float | str | bool]:
+        p = self.planner
+        out: dict[str, float | str | bool] = {
+            "lineup": p.name(),
+            "lineup_ranges": p.ranges_text(self.viscosity_m2_s),
+            "lineup_advice": p.name(p.advice) if p.advice is not None else "",
+            "line_viscosity_m2_s": self.viscosity_m2_s,
+        }
+        if p.change is not None:
+            out["lineup_change"] = p.change.reason
+        return out
 
     def _track_others(self, pv: ProcessValues, sp: float, diagnostics: dict) -> None:
         """Controllers not in command follow the speeds applied this cycle, for a bumpless take-over."""

@@ -92,8 +92,14 @@ class ModeMachine:
             return self._go(Mode.STOPPING, t_s, reason, "controller")
         return None
 
-    def sequence_done(self, t_s: float) -> Transition | None:
+    def sequence_done(self, t_s: float, fallback_reason: str | None = None) -> Transition | None:
+        """The start-up or the stop has ended; a start-up onto a line-up the operating controller cannot
+        drive ends in the PID fallback (``fallback_reason``), not in Auto."""
         if self.mode == Mode.STARTING:
+            if fallback_reason:
+                tr = self._go(Mode.FALLBACK, t_s, f"start-up complete: {fallback_reason}", "sequence")
+                self.fallback_kind, self.fallback_by_operator = "pid", False
+                return tr
             return self._go(Mode.AUTO, t_s, "start-up complete", "sequence")
         if self.mode == Mode.STOPPING:
             return self._go(Mode.STOPPED, t_s, "stop complete", "sequence")

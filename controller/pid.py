@@ -19,7 +19,16 @@ from controller.settings import PidSettings
 from controller.split import SplitMap
 from oilpipe.hydraulics.line import driving_pressure_pa
 
-__all__ = ["PidTuning", "simc_tuning", "PidController"]
+__all__ = ["PidTuning", "simc_tuning", "PidController", "TRACKING_FILTER_S"]
+
+UNREACHABLE_TOLERANCE_M3_S = 1e-3
+UNREACHABLE_CYCLES = 3
+SATURATION_FILTER_S = 30.0
+SATURATED_CYCLES = 30
+"""The demand held at the map's edge this long, the flow still short of the setpoint: unreachable on this map
+(longer than any setpoint step's transient). [cycles]"""
+TRACKING_FILTER_S = 20.0
+"""Low-pass of the flow the integrator is set from while another controller is in command. [s]"""
 
 
 @dataclass(frozen=True)
@@ -67,9 +76,16 @@ class PidController:
         self.limits = limits
         self.cycle_s = limits.cycle_s
         self.tuning = simc_tuning(split, split.clip(setpoint_m3_s), settings)
+        self._unreachable = False
+        self._unreachable_count = 0
+        self._saturated_cycles = 0
+        self._excess = 0.0
+        self._short = 0.0
         self._integral = 0.0
         self._filtered: float | None = None
         self._last_filtered: float | None = None
+        self._tracked: float | None = None
+        """The flow low-passed over TRACKING_FILTER_S: what a take-over starts from, not one noisy sample."""
 
     def _filter(self, flow: float) -> float:
         if self._filtered is None:
@@ -77,6 +93,8 @@ class PidController:
         alpha = self.cycle_s / (self.settings.derivative_filter_s + self.cycle_s)
         self._last_filtered = self._filtered
         self._filtered += alpha * (flow - self._filtered)
+        beta = self.cycle_s / (TRACKING_FILTER_S + self.cycle_s)
+        self._tracked = flow if self._tracked is None else self._tracked + beta * (flow - self._tracked)
         return self._filtered
 
     def _demand(self, pv: ProcessValues, setpoint: float) -> tuple[float, float]:
@@ -95,20 +113,70 @@ class PidController:
             return ControlOutput(speeds=applied, status="flow_bad", diagnostics={"pid_demand_m3_s": math.nan})
         demand, error = self._demand(pv, setpoint_m3_s)
         clipped = self.split.clip(demand)
-        speeds = clamp_speeds(self.split.speeds(clipped), applied, self.limits)
+        target = self.split.speeds(clipped)
+        speeds = clamp_speeds(target, applied, self.limits, running=pv.running)
         # Back-calculation: the integrator is pulled toward what was actually applied.
         applied_demand = clipped
-        if speeds != self.split.speeds(clipped):
+        if speeds != target:
             applied_demand = self.split.flow_for_speeds(speeds)
         self._integral += t.kc * self.cycle_s / t.ti_s * error
         self._integral += self.cycle_s / t.tracking_time_s * (applied_demand - demand)
-        return ControlOutput(speeds=speeds, status="ok", diagnostics={"pid_demand_m3_s": demand})
+        # Averaged over about 30 s: the meter's noise moves both the demand and the error every cycle.
+        g = self.cycle_s / (SATURATION_FILTER_S + self.cycle_s)
+        self._excess += g * ((demand - clipped) - self._excess)
+        self._short += g * (error - self._short)
+        tol = UNREACHABLE_TOLERANCE_M3_S
+        saturated = (self._excess > tol and self._short > tol) or (self._excess < -tol and self._short < -tol)
+        self._saturated_cycles = self._saturated_cycles + 1 if saturated else 0
+        unreachable = self._reachability(setpoint_m3_s)
+        diag = {"pid_demand_m3_s": demand, "setpoint_unreachable": unreachable,
+                "target_flow_m3_s": self.split.clip(setpoint_m3_s)}
+        return ControlOutput(speeds=speeds, status="setpoint_unreachable" if unreachable else "ok", diagnostics=diag)
+
+    @staticmethod
+    def _maps_running(demand_map, applied) -> bool:
+        """Every station the map drives turns: its demand for these speeds means something."""
+        stations = getattr(demand_map, "lineup", range(len(applied)))
+        return all(applied[k] > 0.0 for k in stations)
+
+    def _reachability(self, setpoint_m3_s: float) -> bool:
+        """The setpoint outside the map's feasible range, or the demand held at the map's edge for
+        ``SATURATED_CYCLES`` with the flow short of it (the map's viscosity is not the oil's), with the MPC's
+        hysteresis (3 cycles either way)."""
+        short = (abs(self.split.clip(setpoint_m3_s) - setpoint_m3_s) > UNREACHABLE_TOLERANCE_M3_S
+                 or self._saturated_cycles >= SATURATED_CYCLES)
+        if short != self._unreachable:
+            self._unreachable_count += 1
+            if self._unreachable_count >= UNREACHABLE_CYCLES:
+                self._unreachable, self._unreachable_count = short, 0
+        else:
+            self._unreachable_count = 0
+        return self._unreachable
+
+    def set_map(self, demand_map, setpoint_m3_s: float, applied: tuple[float, ...] | None = None) -> None:
+        """Run on another map (another line-up, or the same at another viscosity), and the SIMC tuning on it.
+
+        With ``applied``, the integrator is shifted by the difference of the two
+        maps' demands for the applied speeds: the next output continues from
+        them, as if the map had never changed (bumpless).
+        """
+        if applied is not None and self._maps_running(self.split, applied) and self._maps_running(demand_map, applied):
+            self._integral += demand_map.flow_for_speeds(applied) - self.split.flow_for_speeds(applied)
+        self.split = demand_map
+        lo, hi = demand_map.flow_min_m3_s, demand_map.flow_max_m3_s
+        inside = min(max(setpoint_m3_s, lo + 0.1 * (hi - lo)), hi - 0.1 * (hi - lo))  # the slope needs room
+        self.tuning = simc_tuning(demand_map, inside, self.settings)
 
     def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
-        """Set the integrator so that the next output equals what is applied now (bumpless)."""
+        """Set the integrator so that the next output equals what is applied now (bumpless).
+
+        The integrator is set from the flow low-passed over ``TRACKING_FILTER_S``,
+        not from this cycle's sample: a take-over must not pass one sample's
+        noise to the pumps as a step.
+        """
         if not pv.flow_ok:
             return
-        filtered = self._filter(pv.flow_m3_s)
-        del filtered
-        applied_demand = self.split.flow_for_speeds(applied) if all(s > 0 for s in applied) else pv.flow_m3_s
-        self._integral = applied_demand - setpoint_m3_s - self.tuning.kc * (setpoint_m3_s - pv.flow_m3_s)
+        self._filter(pv.flow_m3_s)
+        flow = self._tracked if self._tracked is not None else pv.flow_m3_s
+        applied_demand = self.split.flow_for_speeds(applied) if self._maps_running(self.split, applied) else flow
+        self._integral = applied_demand - setpoint_m3_s - self.tuning.kc * (setpoint_m3_s - flow)

@@ -296,6 +296,10 @@ class Reconciler:
         tr = self._tracks[self.model.tags[i]]
         return float(self._sigma_base[i] * math.sqrt(tr.noise_scale_sq))
 
+    def sigma(self, tag: str) -> float:
+        """The noise of a transmitter as the detector has learned it (datasheet x online scale). [unit]"""
+        return self._sigma(self.model.index[tag])
+
     def _initial_theta(self, y: dict[int, float], speeds, running) -> NDArray:
         flows = [v for i, v in y.items() if self.model.rows[i].kind == "flow"]
         q = float(np.median(flows)) if flows else 0.5
@@ -356,7 +360,9 @@ class Reconciler:
         s = self.settings
         model = self.model
         speeds = tuple(float(v) for v in speeds)
-        running = tuple(bool(r) for r in running)
+        # A pump adds head while it turns, whatever its run command says: a tripped station's drive runs
+        # down over several seconds. The rise follows the measured speed.
+        running = tuple(bool(r) or v > 1e-6 for r, v in zip(running, speeds, strict=True))
         ok_value = {t: float(v) for t, v in values.items()
                     if t in model.index and v is not None and math.isfinite(float(v))}
         # A transmitter at the atmospheric floor reads a slack section, which the model does not describe.

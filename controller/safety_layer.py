@@ -198,6 +198,11 @@ class SafetyLayer:
         self._last_flow = q if rec.determinate else None
         return LineView(rec, dict(values), frozenset(bad))
 
+    @property
+    def acceleration_m3_s2(self) -> float:
+        """The reconciled flow's low-passed rate of change. [m^3/s^2]"""
+        return self._accel
+
     # ---------------------------------------------------------------- prediction
     def _rows(self, n: NDArray, state: _State) -> _Rows:
         s = self.settings

@@ -22,6 +22,7 @@ __all__ = [
     "ValidationSettings",
     "RedundancySettings",
     "SafetySettings",
+    "LineupSettings",
     "ControllerSettings",
     "load_controller_settings",
 ]
@@ -143,6 +144,36 @@ class ValidationSettings(Frozen):
     redundancy: RedundancySettings = RedundancySettings()
 
 
+class LineupSettings(Frozen):
+    """Which stations run (``controller.lineup_plan``): re-plans after a station stops, changes on demand."""
+
+    mode: Literal["advise", "auto"] = Field(
+        "advise",
+        description="a setpoint outside the running line-up's range: advise the line-up that holds it "
+                    "(status and a dispatch method) or change to it by a planned sequence",
+    )
+    replan_on_stop: bool = Field(
+        True, description="a station that trips or is stopped: go on with the others when they can hold the "
+                          "limits, instead of stopping the line",
+    )
+    change_duration_s: float = Field(
+        120.0, gt=0.0, le=7200.0,
+        description="a station takes its share (or hands it over) over this, the flow moving to the setpoint [s]",
+    )
+    outside_cycles: int = Field(
+        5, ge=1, le=100000, description="the setpoint outside the running line-up's range this long first [cycles]"
+    )
+    tolerance_m3_s: float = Field(0.002, ge=0.0, le=1.0, description="... by more than this [m^3/s]")
+    dwell_s: float = Field(
+        600.0, ge=0.0, le=86400.0,
+        description="after a change, a setpoint the controller cannot reach inside the range starts no new "
+                    "change for this long (a setpoint outside the range does) [s]",
+    )
+    pressure_margin_bar: float = Field(
+        0.3, ge=0.0, le=50.0, description="margin below P_max and dP max in a line-up's feasible range [bar]"
+    )
+
+
 class SafetySettings(Frozen):
     """The last word before the pumps (``controller.safety_layer``): margins and the prediction horizon."""
 
@@ -182,6 +213,7 @@ class ControllerSettings(Frozen):
     modes: ModeSettings = ModeSettings()
     validation: ValidationSettings = ValidationSettings()
     safety: SafetySettings = SafetySettings()
+    lineup: LineupSettings = LineupSettings()
     adaptive: AdaptiveMpcSettings = AdaptiveMpcSettings()
 
 

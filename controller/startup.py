@@ -21,7 +21,9 @@ from numpy.typing import NDArray
 
 from controller.settings import StartupSettings
 from controller.split import SplitMap
+from oilpipe.hydraulics.line import driving_pressure_pa
 from oilpipe.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
+from oilpipe.hydraulics.steady import illinois, steady_flow
 
 __all__ = ["SpeedPlan", "startup_plan", "stop_plan"]
 
@@ -64,7 +66,17 @@ def _engage_path(split: SplitMap, flow: float, samples: int) -> tuple[NDArray, N
     return n1, n2
 
 
-def startup_plan(split: SplitMap, setpoint_m3_s: float, duration_s: float, settings: StartupSettings) -> SpeedPlan:
+def startup_plan(split: SplitMap, setpoint_m3_s: float, duration_s: float, settings: StartupSettings,
+                 head_alone=None) -> SpeedPlan:
+    """From rest to the setpoint within ``duration_s``.
+
+    ``head_alone`` (a ``controller.lineup.LineupMap`` of the head station
+    alone): the setpoint lies in that line-up's range and outside the whole
+    line's, so the head station alone brings the line up to it and the
+    others stay on their bypass; the line then runs on that line-up.
+    """
+    if head_alone is not None:
+        return _head_alone_plan(split, head_alone, setpoint_m3_s, duration_s, settings)
     q_sp = split.clip(setpoint_m3_s)
     q_a = max(split.flow_min_m3_s, settings.handover_flow_fraction * q_sp)
     t_a = settings.nps1_alone_share * duration_s
@@ -89,10 +101,35 @@ def startup_plan(split: SplitMap, setpoint_m3_s: float, duration_s: float, setti
     return SpeedPlan(t_s=t, n1=n1, n2=n2, nps2_run_from_s=t_a, starting=True)
 
 
+def _head_alone_plan(split: SplitMap, head_map, setpoint_m3_s: float, duration_s: float,
+                     settings: StartupSettings) -> SpeedPlan:
+    q_sp = head_map.clip(setpoint_m3_s)
+    t_c = (1.0 - settings.settle_share) * duration_s
+    n = 60
+    q = np.linspace(0.0, q_sp, n)
+    # Inside the line-up's range its map (at the estimated viscosity); below it, the start-up's own ramp
+    # of the head station alone, scaled to meet the map where the range begins.
+    q_lo = head_map.flow_min_m3_s
+    scale = head_map.speeds(q_lo)[0] / max(split.nps1_alone_speed(q_lo), 1e-9)
+    n1 = np.array([head_map.speeds(v)[0] if v >= q_lo else scale * split.nps1_alone_speed(v) for v in q])
+    n1[0] = 0.0
+    t = np.concatenate([np.linspace(0.0, t_c, n), [duration_s]])
+    n1 = np.concatenate([n1, [n1[-1]]])
+    return SpeedPlan(t_s=t, n1=n1, n2=np.zeros_like(n1), nps2_run_from_s=float("inf"), starting=True)
+
+
 def stop_plan(
-    split: SplitMap, speeds: tuple[float, float], flow_m3_s: float, duration_s: float, settings: StartupSettings
+    split: SplitMap, speeds: tuple[float, float], flow_m3_s: float, duration_s: float, settings: StartupSettings,
+    viscosity_m2_s: float | None = None,
 ) -> SpeedPlan:
-    """From the current speeds down the start-up path to rest within ``duration_s``."""
+    """From the current speeds down the start-up path to rest within ``duration_s``.
+
+    No speed rises on the way down, and neither does NPS-1's discharge: where
+    NPS-2 hands its share back (the flow falls, and NPS-1's pump climbs its
+    curve), NPS-1 is slowed so that its steady discharge at ``viscosity_m2_s``
+    (the controller's estimate; the split's design value if None) stays at
+    the lowest reached so far.
+    """
     q_from = split.clip(flow_m3_s)
     q_a = max(split.flow_min_m3_s, settings.handover_flow_fraction * q_from)
     n = 60
@@ -115,4 +152,34 @@ def stop_plan(
     t = np.concatenate([t_c, t_b[1:], t_a[1:]])
     n1 = np.concatenate([sp_c[:, 0], n1_b[::-1][1:], n1_a[1:]])
     n2 = np.concatenate([sp_c[:, 1], n2_b[::-1][1:], np.zeros(n - 1)])
+    # On the way down no speed ever rises: the path back onto the split line (which may ask for more flow
+    # than the line has now) and NPS-2's hand-over (NPS-1 taking its share) are held at the speed reached.
+    n1, n2 = np.minimum.accumulate(n1), np.minimum.accumulate(n2)
+    n1 = _discharge_never_rises(split, n1, n2, split.viscosity_m2_s if viscosity_m2_s is None else viscosity_m2_s)
     return SpeedPlan(t_s=t, n1=n1, n2=n2, nps2_run_from_s=t2, starting=False)
+
+
+def _discharge_never_rises(split: SplitMap, n1: NDArray, n2: NDArray, nu: float) -> NDArray:
+    line = split.line
+    st = line.pipeline.stations[0]
+    rho = line.pipeline.density_kg_m3
+
+    def discharge_pa(a: float, b: float) -> float:
+        q = steady_flow(line, (a, b), nu)
+        return station_pressure_rise_pa(a, q, st.pump, rho) if a > 0.0 else 0.0
+
+    out = n1.copy()
+    lowest = discharge_pa(float(out[0]), float(n2[0]))
+    for i in range(1, len(out)):
+        out[i] = min(out[i], out[i - 1])
+        d = discharge_pa(float(out[i]), float(n2[i]))
+        if d > lowest + 1.0:
+            # NPS-1's rise held at the lowest: the flow that balances the line with it, then its speed.
+            b = float(n2[i])
+            q_hi = steady_flow(line, (float(out[i]), b), nu)
+            balance = lambda q, b=b, r=lowest: driving_pressure_pa(line, q, (0.0, b), nu) + r  # noqa: E731
+            q = illinois(balance, 0.0, q_hi) if balance(0.0) > 0.0 > balance(q_hi) else 0.0
+            out[i] = min(float(out[i]), speed_for_pressure_rise(lowest, q, st.pump, rho))
+            d = discharge_pa(float(out[i]), b)
+        lowest = min(lowest, d)
+    return out

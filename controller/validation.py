@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 
 SignalRanges = dict[str, tuple[float, float]]
 ACCEPT_JUMP_AFTER = 3
+JUMP_SIGMAS = 6.0
+"""A change between two samples beyond this many of their noise sigmas is not noise."""
 SUBSTITUTE_MAX_SIGMA = {"flow": 0.01, "pressure": 0.5}
 """A reconciled value replaces a bad reading only when it is known this well. [m^3/s], [bar]"""
 
@@ -88,11 +90,17 @@ class Validator:
         )
 
     def _max_step(self, name: str) -> float:
+        """The largest credible change in one cycle: the configured step, or what the transmitter's own
+        noise (as the cross-check has learned it) makes of two samples, whichever is larger."""
         if name.endswith("_m3_s"):
-            return self.settings.flow_max_step_m3_s
-        if name.endswith("_pressure_bar"):
-            return self.settings.pressure_max_step_bar
-        return math.inf
+            step = self.settings.flow_max_step_m3_s
+        elif name.endswith("_pressure_bar"):
+            step = self.settings.pressure_max_step_bar
+        else:
+            return math.inf
+        if self.reconciler is not None and name in self.reconciler.model.index:
+            step = max(step, JUMP_SIGMAS * math.sqrt(2.0) * self.reconciler.sigma(name))
+        return step
 
     def _check(self, name: str, value: float | None) -> tuple[str | None, bool]:
         """Why the reading is bad on its own (or None), and whether it is a persistent jump to confirm."""

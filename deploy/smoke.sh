@@ -36,7 +36,7 @@ readonly PLANT="oilpipe-smoke-plant"
 readonly CONTROLLER="oilpipe-smoke-controller"
 readonly LOG_DIR="${OILPIPE_SMOKE_LOG_DIR:-${REPO}/out/smoke}"
 readonly MODBUS_PORT=5020
-readonly HEALTH_URL="http://127.0.0.1:9100/health"
+readonly HEALTH_URL="http://127.0.0.1:9108/health"
 
 WORK_DIR=""
 ROOTFS=""
@@ -204,7 +204,7 @@ t_run=$(date +%s)
 user="$(pm image inspect --format '{{.Config.User}}' "$IMAGE")"
 if [[ "$user" == "10001:10001" ]]; then pass "image USER is ${user}"; else fail "image USER is '${user}', not 10001:10001"; fi
 health="$(pm image inspect --format '{{if .HealthCheck}}{{json .HealthCheck.Test}}{{end}}' "$IMAGE")"
-if [[ "$health" == *"9100/health"* ]]; then pass "image HEALTHCHECK probes ${HEALTH_URL}"; else fail "image HEALTHCHECK missing or not on /health: '${health}'"; fi
+if [[ "$health" == *"9108/health"* ]]; then pass "image HEALTHCHECK probes ${HEALTH_URL}"; else fail "image HEALTHCHECK missing or not on /health: '${health}'"; fi
 # the same command without its leading "CMD", the form `podman run --health-cmd` takes
 health_cmd="$(pm image inspect --format '{{if .HealthCheck}}{{json (slice .HealthCheck.Test 1)}}{{end}}' "$IMAGE")"
 size_mb="$(pm image inspect --format '{{.Size}}' "$IMAGE" | awk '{ printf "%.0f", $1 / 1e6 }')"
@@ -270,7 +270,7 @@ if [[ ",${COMMANDS}," != *",controller,"* ]]; then
     fi
 elif ((plant_ok)); then
     # The controller's CLI is young: pass each override only when its --help lists the option.
-    # Plant at 127.0.0.1:5020 (shared namespace), health on 9100 (the image's HEALTHCHECK and the
+    # Plant at 127.0.0.1:5020 (shared namespace), health on 9108 (the image's HEALTHCHECK and the
     # manifests), historian and warm-restart state on the data volume (the root is read-only).
     ctl_help="$(pm run --rm --pull=never --no-healthcheck --network none "$IMAGE" controller --help 2>&1 || true)"
     has_opt() { grep -q -- "$1[ =]" <<<"$ctl_help"; }
@@ -280,7 +280,7 @@ elif ((plant_ok)); then
     elif has_opt --host; then
         ctl_args+=(--host 127.0.0.1 --port "$MODBUS_PORT")
     fi
-    if has_opt --metrics-port; then ctl_args+=(--metrics-port 9100); fi
+    if has_opt --metrics-port; then ctl_args+=(--metrics-port 9108); fi
     if has_opt --historian; then ctl_args+=(--historian /var/lib/oilpipe/data/historian.sqlite); fi
     if has_opt --state; then ctl_args+=(--state /var/lib/oilpipe/data/controller-state.json); fi
     log "run ${CONTROLLER}: oilpipe ${ctl_args[*]}"

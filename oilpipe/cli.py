@@ -1,15 +1,43 @@
-"""The ``oilpipe`` command: one entry point, one subcommand per job."""
+"""The ``oilpipe`` command: one entry point, one subcommand per job.
+
+Every bad input and every problem of the environment (a port in use, an output directory that
+cannot be written, a missing or invalid config file) is one line on stderr and exit code 2,
+found before any long work; SIGTERM is handled as SIGINT (``finally`` blocks run, child
+processes are stopped) and ends the command with 143 (SIGINT: 130).
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+import tempfile
 from pathlib import Path
 
+import tomli_w
+
+from oilpipe.cliutil import (
+    OneLineParser,
+    check_out_dir,
+    one_line,
+    terminate_like_interrupt,
+    terminated_by,
+)
 from oilpipe.config import ConfigError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "version"]
+
+
+def version() -> str:
+    try:
+        from importlib.metadata import PackageNotFoundError
+        from importlib.metadata import version as dist_version
+
+        return dist_version("oilpipe")
+    except PackageNotFoundError:  # a source tree that is not installed
+        from oilpipe import __version__
+
+        return __version__
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
@@ -29,10 +57,10 @@ def _cmd_study(args: argparse.Namespace) -> int:
     unknown = [c for c in names if c not in CONTROLLER_NAMES]
     if unknown or not names:
         raise ConfigError(f"--controllers: unknown {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
+    out = check_out_dir(args.out)  # before the run, not after it
     records = [
         run_scenario(scenario, plant, settings, name, progress=terminal_progress(name)) for name in names
     ]
-    out = Path(args.out)
     doc = write_outputs(records, out, report=not args.no_report)
     for name, met in doc["controllers"].items():
         print(
@@ -46,18 +74,89 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from oilpipe.scenarios import builtin_scenarios, load_scenario
+    from oilpipe.scenarios import builtin_scenarios, load_scenario, scenarios_dir
 
-    for name in builtin_scenarios():
+    names = builtin_scenarios()
+    if not names:
+        raise ConfigError(f"no built-in scenarios in {scenarios_dir()} (OILPIPE_CONFIG_DIR or the package's defaults)")
+    for name in names:
         sc = load_scenario(name)
         print(f"{name:24s} {sc.duration_s / 60:6.0f} min  {sc.plant_model:6s}  {sc.description}")
     return 0
 
 
+# ---------------------------------------------------------------- the controller on an accelerated clock
+
+_REAL_TIME_FIGURES = ("read_budget_s", "compute_budget_s", "write_budget_s", "publish_budget_s", "record_budget_s")
+
+
+def _scaled_service_config(args: argparse.Namespace) -> tuple[Path, str] | None:
+    """For ``--time-scale N``: the service config with its real-time budgets and plant timeout divided by N.
+
+    Only when the config as given does not fit the accelerated wall period, and only for a file
+    written for real time (no ``cycle.time_scale`` of its own other than 1: ``config/service.toml``
+    ships real-time figures); a config written for a faster clock is taken as it is, and its own
+    error stands. Returns (path of the derived file, note) or None when nothing needs scaling.
+    """
+    from controller.service.config import CycleConfig, PlantLinkConfig, load_service_config
+    from oilpipe.config import default_config_dir, read_toml
+
+    path = Path(args.config) if args.config else default_config_dir() / "service.toml"
+    if not args.config and not path.exists():
+        path = None
+    overrides = {"cycle.time_scale": args.time_scale, "cycle.lockstep": args.lockstep}
+    try:
+        load_service_config(path, overrides)
+        return None  # fits as it is
+    except ConfigError as exc:
+        first_error = exc
+    data = read_toml(path) if path is not None else {}
+    cycle = dict(data.get("cycle") or {})
+    scale = float(args.time_scale) if args.time_scale is not None else 1.0
+    # Only a file written for real time (no time_scale of its own) has real-time figures to scale.
+    if args.lockstep or cycle.get("lockstep") or float(cycle.get("time_scale", 1.0)) != 1.0 or not scale > 1.0:
+        raise first_error
+    plant = dict(data.get("plant") or {})
+    for key in _REAL_TIME_FIGURES:
+        cycle[key] = float(cycle.get(key, CycleConfig.model_fields[key].default)) / scale
+    plant["timeout_s"] = float(plant.get("timeout_s", PlantLinkConfig.model_fields["timeout_s"].default)) / scale
+    derived = dict(data, cycle=cycle, plant=plant)
+    tmp = Path(tempfile.mkdtemp(prefix="oilpipe-controller-"))
+    out = tmp / "service.toml"
+    out.write_text(tomli_w.dumps(derived))
+    try:
+        load_service_config(out, overrides)
+    except ConfigError:
+        raise first_error from None  # scaling does not make it fit: the config's own error
+    source = path if path is not None else "the defaults"
+    note = (f"oilpipe controller: time scale {scale:g}: the stage budgets and plant.timeout_s of {source} are "
+            f"real-time figures, used divided by {scale:g} (read {cycle['read_budget_s']:.3g} s, compute "
+            f"{cycle['compute_budget_s']:.3g} s, write {cycle['write_budget_s']:.3g} s, plant timeout "
+            f"{plant['timeout_s']:.3g} s of a {2.0 / scale:.3g} s wall period); set them in the config to choose")
+    return out, note
+
+
+def _cmd_controller(args: argparse.Namespace) -> int:
+    from controller.service import main as service
+
+    scaled = _scaled_service_config(args) if args.time_scale is not None else None
+    if scaled is None:
+        return service.run(args)
+    path, note = scaled
+    print(note, file=sys.stderr, flush=True)
+    args.config = str(path)
+    try:
+        return service.run(args)
+    finally:
+        path.unlink(missing_ok=True)
+        path.parent.rmdir()
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="oilpipe", description="Adaptive-predictive control of a main oil pipeline")
+    parser = OneLineParser(prog="oilpipe", description="Adaptive-predictive control of a main oil pipeline")
+    parser.add_argument("--version", action="version", version=f"oilpipe {version()}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
 
     p = sub.add_parser("study", help="run a scenario offline, in one process, and write metrics and a report")
     p.add_argument("--scenario", default="paper", help="built-in scenario name or a TOML file (default: paper)")
@@ -79,13 +178,15 @@ def _add_optional_commands(sub) -> None:
     """Subcommands of the services, registered by their own modules."""
     from importlib import import_module
 
+    wrappers = {"controller": _cmd_controller}
     for module_name, command, help_text in (
         ("plant_sim.process", "plant", "run the plant simulator as a PLC on Modbus TCP / OPC UA"),
         ("plant_sim.admin", "plant-fault", "inject a fault into a running plant simulator"),
         ("controller.service.main", "controller", "run the controller service (2 s soft-PLC cycle)"),
         ("controller.service.dispatch_users", "dispatch-user", "manage the dispatch OPC UA users (hashed passwords)"),
         ("oilpipe.hil", "hil", "run plant and controller as separate processes on a scenario"),
-        ("oilpipe.bench", "bench", "run the benchmarks and print their figures"),
+        ("oilpipe.historian_cli", "historian", "the controller historian: export cycles and events, summarise runs"),
+        ("oilpipe.campaign", "campaign", "a randomized scenario campaign: both controllers, judged against the criteria"),
     ):
         try:
             module = import_module(module_name)
@@ -95,7 +196,18 @@ def _add_optional_commands(sub) -> None:
             raise
         p = sub.add_parser(command, help=help_text)
         module.add_arguments(p)
-        p.set_defaults(func=module.run)
+        p.set_defaults(func=wrappers.get(command, module.run))
+    try:
+        from controller.service import dispatch_nodeset
+    except ModuleNotFoundError as exc:
+        if not (exc.name and "controller.service".startswith(exc.name)):
+            raise
+        return
+    p = sub.add_parser("dispatch", help="the dispatch OPC UA server's information model")
+    what = p.add_subparsers(dest="dispatch_command", required=True, parser_class=OneLineParser)
+    q = what.add_parser("nodeset", help="export the information model as a NodeSet2 XML file (UANodeSet schema)")
+    dispatch_nodeset.add_arguments(q)
+    q.set_defaults(func=dispatch_nodeset.run)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,14 +217,17 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    terminate_like_interrupt()
+    logging.getLogger("oilpipe").debug("oilpipe %s: started", args.command)
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:
-        print(f"oilpipe: {exc}", file=sys.stderr)
+        print(f"oilpipe {args.command}: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("oilpipe: interrupted", file=sys.stderr)
-        return 130
+        sig = terminated_by()
+        print(f"oilpipe {args.command}: {'terminated (SIGTERM)' if sig else 'interrupted'}", file=sys.stderr)
+        return 128 + sig if sig else 130
     except BrokenPipeError:  # output piped into head and the like: not an error of ours
         sys.stderr.close()
         return 0

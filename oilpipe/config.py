@@ -251,13 +251,18 @@ class PlantConfig(Frozen):
 def default_config_dir() -> Path:
     """The directory holding the project's TOML files.
 
-    ``OILPIPE_CONFIG_DIR`` wins; otherwise ``config/`` beside the packages
-    (a source checkout or an image that mounts it at the same place).
+    ``OILPIPE_CONFIG_DIR`` wins; otherwise ``config/`` beside the packages (a
+    source checkout, an editable install); otherwise the defaults the package
+    ships (``oilpipe/defaults/``, a copy of ``config/`` made when the wheel is
+    built): an installed package works without the repository.
     """
     env = os.environ.get("OILPIPE_CONFIG_DIR")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1] / "config"
+    checkout = Path(__file__).resolve().parents[1] / "config"
+    if checkout.is_dir():
+        return checkout
+    return Path(__file__).resolve().parent / "defaults"
 
 
 M = TypeVar("M", bound=BaseModel)

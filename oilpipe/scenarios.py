@@ -42,6 +42,7 @@ __all__ = [
     "LocalStopEvent",
     "ModeEvent",
     "ManualSpeedEvent",
+    "LineupEvent",
     "CommandEvent",
     "PlantFaultEvent",
     "Event",
@@ -142,6 +143,19 @@ class CommandEvent(Frozen):
     command: Literal["start", "stop"]
 
 
+class LineupEvent(Frozen):
+    """An operator applies a station line-up: the advised one (``stations`` empty) or the stations named.
+
+    The controller starts the planned change at the next cycle, or refuses it
+    (nothing advised, a station that cannot run, a line-up that holds no flow
+    within the limits); a refusal is recorded, the run goes on.
+    """
+
+    kind: Literal["lineup"] = "lineup"
+    t_s: float = Field(ge=0.0)
+    stations: tuple[str, ...] = ()
+
+
 class PlantFaultEvent(Frozen):
     """A fault of the plant process itself (HIL only): it stops answering, or answers late."""
 
@@ -159,6 +173,7 @@ Event = Annotated[
     | ModeEvent
     | ManualSpeedEvent
     | CommandEvent
+    | LineupEvent
     | PlantFaultEvent,
     Field(discriminator="kind"),
 ]

@@ -15,7 +15,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +30,7 @@ from oilpipe.hydraulics.line import Line, driving_pressure_pa
 from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
 from oilpipe.scenarios import (
     CommandEvent,
+    LineupEvent,
     LocalStopEvent,
     ManualSpeedEvent,
     ModeEvent,
@@ -106,11 +107,15 @@ def record_row(
     status: str,
     compute_ms: float,
     verdicts: dict[str, str] | None = None,
+    tags: Sequence[str] = (),
 ) -> dict:
     """One cycle of a record: the true plant state at t and what the controller decided then.
 
     ``verdicts`` are the validator's reasons for the readings it did not take as read
-    (tag -> missing, nan, range, frozen, jump, bias, drift).
+    (tag -> missing, nan, range, frozen, jump, bias, drift); each of ``tags`` gets
+    a column ``verdict_<tag>`` (``ok`` or the reason). Every station's state
+    (``<station>_state``), the line-up, the line's viscosity estimate and the
+    fallback reason come from the core's diagnostics.
 
     The offline study and the HIL runner (``oilpipe.hil``) both build their
     records with it, so their metrics are computed from the same columns.
@@ -129,6 +134,7 @@ def record_row(
         "nps1_discharge_bar": out.discharge_bar[0],
         "nps2_suction_bar": out.suction_bar[1],
         "nps2_discharge_bar": out.discharge_bar[1],
+        "nps1_running": float(out.running[0] and out.speeds[0] > 0.0),
         "nps2_running": float(out.running[1] and out.speeds[1] > 0.0),
         "min_line_bar": out.min_line_bar,
         "max_pressure_bar": out.max_pressure_bar,
@@ -153,6 +159,14 @@ def record_row(
         "safety_binding": str(d.get("safety_binding", "") or ""),
         "safety_degraded": float(bool(d.get("safety_degraded", False))),
         "verdicts": ",".join(f"{tag}:{why}" for tag, why in sorted((verdicts or {}).items())),
+        "setpoint_unreachable": float(bool(d.get("setpoint_unreachable", False))),
+        "lineup": str(d.get("lineup", "") or ""),
+        "lineup_advice": str(d.get("lineup_advice", "") or ""),
+        "lineup_change": str(d.get("lineup_change", "") or ""),
+        "line_viscosity_m2_s": _num(d.get("line_viscosity_m2_s")),
+        "fallback_reason": str(d.get("fallback_reason", "") or ""),
+        **{k: str(v) for k, v in d.items() if k.endswith("_state") and isinstance(v, str)},
+        **{f"verdict_{tag}": (verdicts or {}).get(tag, "ok") for tag in tags},
     }
 
 
@@ -183,11 +197,14 @@ def run_scenario(
         plant.set_viscosity(nu0)
         core.command("start", 0.0, user="scenario")
     else:
-        point = steady_point_for_flow(line, scenario.setpoint_at(0.0), nu0, settings.split.rule, settings.split.suction_margin_bar)
-        plant = make_plant(cfg, flow_m3_s=steady_flow(line, point.speeds, nu0), speeds=point.speeds)
+        speeds, running = steady_start(cfg, core.lineups, scenario.setpoint_at(0.0), nu0, settings)
+        plant = make_plant(cfg, flow_m3_s=steady_flow(line, speeds, nu0), speeds=speeds)
+        for k, on in enumerate(running):
+            plant.set_running(k, on)
         plant.set_viscosity(nu0)
-        core.take_over(point.speeds, (True, True), Mode.AUTO, 0.0)
-    sensors = Sensors(scenario.noise, measurement_names(cfg.pipeline))
+        core.take_over(speeds, running, Mode.AUTO, 0.0)
+    tags = measurement_names(cfg.pipeline)
+    sensors = Sensors(scenario.noise, tags)
     out = plant.outputs
     # The station PLCs stand between the core and the drives, as in the plant process.
     plcs = StationPlcs(plc or load_plc_config(), cfg, tuple(out.running), tuple(out.speeds))
@@ -217,19 +234,32 @@ def run_scenario(
                 plcs.local_stop(_station_index(cfg, ev.station), t, source="scenario")
                 if ev.end_s is not None:
                     releases.append((ev.end_s, _station_index(cfg, ev.station)))
-            elif isinstance(ev, ModeEvent):
-                core.command(ev.mode, t, user="scenario")
+            elif isinstance(ev, ModeEvent | CommandEvent):
+                command = ev.mode if isinstance(ev, ModeEvent) else ev.command
+                try:
+                    core.command(command, t, user="scenario")
+                except PermissionError as exc:  # as an operator's: refused, recorded, the run goes on
+                    mode = str(core.modes.mode)
+                    record.transitions.append({"t_s": t, "from": mode, "to": mode, "by": "scenario",
+                                               "reason": f"command {command!r} refused: {exc}"})
             elif isinstance(ev, ManualSpeedEvent):
                 core.set_manual_speed(_station_index(cfg, ev.station), ev.speed)
-            elif isinstance(ev, CommandEvent):
-                core.command(ev.command, t, user="scenario")
+            elif isinstance(ev, LineupEvent):
+                mode = str(core.modes.mode)
+                try:
+                    what = core.apply_lineup(t, user="scenario", lineup=ev.stations or None)
+                    record.transitions.append({"t_s": t, "from": mode, "to": mode, "by": "scenario",
+                                               "reason": f"line-up {what}"})
+                except PermissionError as exc:
+                    record.transitions.append({"t_s": t, "from": mode, "to": mode, "by": "scenario",
+                                               "reason": f"line-up refused: {exc}"})
             # plant_fault events concern the plant process (HIL) and do nothing offline
         readings = sensors.read(true_signals(out, cfg.pipeline), t)
         readings |= station_states(plcs, cfg)
         res = core.step(readings, t)
         record.rows.append(
             record_row(t, out, readings.get("flow_m3_s"), res.setpoint_m3_s, res.speeds, res.diagnostics,
-                       str(res.mode), res.status, res.compute_ms, res.bad)
+                       str(res.mode), res.status, res.compute_ms, res.bad, tags)
         )
         record.transitions += [
             {"t_s": tr.t_s, "from": str(tr.source), "to": str(tr.target), "reason": tr.reason, "by": tr.by}
@@ -250,6 +280,33 @@ def run_scenario(
     return record
 
 
+def steady_start(cfg: PlantConfig, lineups, setpoint_m3_s: float, viscosity_m2_s: float,
+                 settings: ControllerSettings) -> tuple[tuple[float, ...], tuple[bool, ...]]:
+    """Speeds and run states of a line in steady operation at the first setpoint, within every limit.
+
+    The load split of the whole line when it holds the setpoint; otherwise the
+    line-up that does (``controller.lineup``), or, if none does, the nearest
+    flow the widest line-up can hold: a study never starts outside the limits.
+    """
+    line = Line.from_config(cfg)
+    full = tuple(range(len(cfg.pipeline.stations)))
+    point = steady_point_for_flow(line, setpoint_m3_s, viscosity_m2_s, settings.split.rule,
+                                  settings.split.suction_margin_bar)
+    if point.feasible:
+        return tuple(point.speeds), tuple(True for _ in full)
+    ranges = {lu: r for lu, r in lineups.ranges(viscosity_m2_s).items() if r is not None}
+    holding = [lu for lu, r in ranges.items() if r.contains(setpoint_m3_s)]
+    lineup = max(holding, key=len) if holding else max(ranges, key=lambda lu: (len(lu), ranges[lu].flow_max_m3_s))
+    rng = ranges[lineup]
+    q = rng.clip(setpoint_m3_s)
+    mid = 0.5 * (rng.flow_min_m3_s + rng.flow_max_m3_s)
+    for step in range(51):  # the range is the viscosity bucket's: step inward until the point holds here
+        speeds = lineups.point(lineup, q + (mid - q) * step / 50, viscosity_m2_s)
+        if speeds is not None:
+            return tuple(speeds), tuple(k in lineup for k in full)
+    return tuple(point.speeds), tuple(True for _ in full)
+
+
 def _profile_with_suctions(out: PlantOutputs, line: Line) -> tuple[float, np.ndarray, np.ndarray]:
     """The profile with each station's suction just before its discharge, so the jump is drawn upright."""
     x, p = out.profile.x_km.copy(), out.profile.pressure_bar.copy()
@@ -261,12 +318,28 @@ def _profile_with_suctions(out: PlantOutputs, line: Line) -> tuple[float, np.nda
     return out.time_s, x, p
 
 
+OPERATING_MODES = frozenset({"Auto", "Fallback", "Manual"})
+
+
+def operating_mask(rec: RunRecord) -> np.ndarray:
+    """Cycles in operation: from the scenario's operating start, in Auto, Fallback or Manual.
+
+    The window ends at any stop, protective or commanded (Stopping, Stopped),
+    and opens again at the next operation (after a new start-up): a line that
+    is stopping is not held to the operating limits nor to the setpoint.
+    """
+    t = rec.column("t_s")
+    modes = rec.strings("mode")
+    return (t >= rec.scenario.operation_start_s - 1e-9) & np.array([m in OPERATING_MODES for m in modes])
+
+
 def _operation_window(rec: RunRecord) -> tuple[float, float]:
-    sc = rec.scenario
-    start = sc.operation_start_s
-    stops = [e.t_s for e in sc.events if isinstance(e, CommandEvent) and e.command == "stop"]
-    end = min(stops) if stops else sc.duration_s
-    return start, end
+    """First and last instant of operation (for the time axes of the integrals and settling). [s]"""
+    t = rec.column("t_s")
+    op = operating_mask(rec)
+    if not op.any():
+        return rec.scenario.operation_start_s, rec.scenario.operation_start_s
+    return float(t[op][0]), float(t[op][-1]) + rec.scenario.cycle_s
 
 
 def _viscosity_jump(rec: RunRecord) -> tuple[float, float, float] | None:
@@ -299,7 +372,7 @@ def evaluate(rec: RunRecord) -> dict:
     q = rec.column("flow_true_m3_s")
     sp = rec.column("setpoint_m3_s")
     t0, t1 = _operation_window(rec)
-    op = (t >= t0 - 1e-9) & (t < t1 - 1e-9)
+    op = operating_mask(rec)
     e = q - sp
     res: dict = {}
     res.update(m.error_integrals(t[op], e[op], dt, t0))
@@ -328,7 +401,14 @@ def evaluate(rec: RunRecord) -> dict:
         rec.column("nps2_discharge_bar") - rec.column("nps2_suction_bar"),
     )
     res["max_station_dp_mpa"] = float(np.max(dp) / 10.0)
-    rate = np.maximum(m.max_rate(rec.column("nps1_discharge_bar"), dt), m.max_rate(rec.column("nps2_discharge_bar"), dt))
+    # The pressure-rate limit binds a running station's discharge; a station that trips or stops runs
+    # down on its drive, whatever the controller does.
+    rates = []
+    for k in (1, 2):
+        run = rec.column(f"nps{k}_running") > 0.5
+        both = np.concatenate([[False], run[1:] & run[:-1]])
+        rates.append(np.where(both, m.max_rate(rec.column(f"nps{k}_discharge_bar"), dt), 0.0))
+    rate = np.maximum(rates[0], rates[1])
     res["max_pressure_rate_bar_s"] = float(np.max(rate))
     violations = limit_violations(rec, rate, dp, n2_run, op)
     res["limit_violation_cycles"] = int(np.count_nonzero(violations))
@@ -372,12 +452,17 @@ def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_ru
     s2 = cfg.pipeline.stations[1].suction_pressure_min_bar
     if s2 is not None:
         bad |= n2_run & (rec.column("nps2_suction_bar") < s2 - tol)
-    p_min = np.where(op, lim.line_pressure_min_bar, lim.line_pressure_min_transient_bar)
+    # P_min: the operating minimum in operation, the transient one while starting; a line that is
+    # stopping or stopped comes to rest, which drains its high points whatever the speeds.
+    starting = np.array([md == "Starting" for md in rec.strings("mode")])
+    p_min = np.where(op, lim.line_pressure_min_bar, np.where(starting, lim.line_pressure_min_transient_bar, -np.inf))
     bad |= rec.column("min_line_bar") < p_min - tol
+    # A station that starts or stops (a start-up, a change of line-up) passes below its lowest speed.
+    changing = np.array([s == "lineup_change" for s in rec.strings("status")])
     for k, st in enumerate(cfg.pipeline.stations[:2]):
         n = rec.column(f"nps{k + 1}_speed_cmd")
         bad |= n > st.speed_max + tol
-        bad |= op & (n > 0.0) & (n < st.speed_min - tol)
+        bad |= op & ~changing & (n > 0.0) & (n < st.speed_min - tol)
         # The rate limit binds a running drive; a stop command (setpoint 0) is the drive's own ramp-down.
         both_on = np.concatenate([[False], (n[1:] > 0.0) & (n[:-1] > 0.0)])
         bad |= both_on & (m.max_rate(n, 1.0) > lim.speed_rate_max_per_cycle + tol)
@@ -386,22 +471,39 @@ def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_ru
 
 TIMESERIES_COLUMNS = (
     "t_s", "flow_true_m3_s", "flow_measured_m3_s", "setpoint_m3_s", "nps1_speed_cmd", "nps2_speed_cmd",
+    "nps1_running", "nps2_running",
     "nps1_speed", "nps2_speed", "nps1_suction_bar", "nps1_discharge_bar", "nps2_suction_bar",
     "nps2_discharge_bar", "min_line_bar", "max_pressure_bar", "viscosity_m2_s", "flow_estimate_m3_s",
     "disturbance_estimate_m3_s", "a_hat", "nis", "viscosity_estimate_m2_s", "target_flow_m3_s", "slack_max",
     "setpoint_reachable", "qp_status", "fallback_rung", "mode", "status", "compute_ms",
     "line_flow_estimate_m3_s", "sensor_faults", "substituted", "safety_intervened", "safety_binding",
-    "safety_degraded", "verdicts",
+    "safety_degraded", "verdicts", "setpoint_unreachable", "lineup", "lineup_advice", "lineup_change",
+    "line_viscosity_m2_s", "fallback_reason",
 )
+"""The fixed columns; after them every station's state (``nps1_state``, ...) and a verdict per validated tag
+(``verdict_flow_m3_s``, ...), as many as the line has."""
+
+
+def timeseries_columns(records: list[RunRecord]) -> tuple[str, ...]:
+    """The fixed columns, then the line's own: station states and per-tag verdicts, in first-seen order."""
+    extra: dict[str, None] = {}
+    for rec in records:
+        for r in rec.rows[:1]:
+            extra.update((k, None) for k in r if k.endswith("_state") and k not in TIMESERIES_COLUMNS)
+    for rec in records:
+        for r in rec.rows[:1]:
+            extra.update((k, None) for k in r if k.startswith("verdict_"))
+    return (*TIMESERIES_COLUMNS, *extra)
 
 
 def write_timeseries(records: list[RunRecord], path: Path) -> None:
+    columns = timeseries_columns(records)
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(("controller", *TIMESERIES_COLUMNS))
+        w.writerow(("controller", *columns))
         for rec in records:
             for r in rec.rows:
-                w.writerow((rec.controller, *(_fmt(r[c]) for c in TIMESERIES_COLUMNS)))
+                w.writerow((rec.controller, *(_fmt(r.get(c, "")) for c in columns)))
 
 
 def _fmt(v) -> str:

@@ -319,10 +319,11 @@ class _PeerRequestHandler(ServerRequestHandler):
             self._closed_reported = True
             self.plc.connection_lost(self.peer)
 
-    async def handle_request(self):
+    async def handle_request(self, *args, **kwargs):
+        # pymodbus 3.16.3 passes (pdu, addr), earlier 3.16 releases nothing: whatever it passes goes on.
         token = REQUEST_PEER.set(self.peer)
         try:
-            await super().handle_request()
+            await super().handle_request(*args, **kwargs)
         finally:
             REQUEST_PEER.reset(token)
 

@@ -94,6 +94,15 @@ class PlcConfig(Frozen):
     watchdog_cycles: int = Field(
         3, ge=1, le=100_000, description="local mode when the heartbeat has not advanced for this many cycles"
     )
+    watchdog_min_s: float = Field(
+        0.5, ge=0.0, le=3600.0,
+        description="on a clock (not in lockstep) the watchdog also waits at least this much wall time since the "
+        "heartbeat last advanced: it expires after max(watchdog_cycles cycles, watchdog_min_s) [wall s]",
+    )
+    watchdog_armed_at_start: bool = Field(
+        True, description="false: the watchdog arms at the first heartbeat seen (until then no supervisor has "
+        "ever been there, and the stations keep their start mode); true: it runs from the start"
+    )
     start_mode: Literal["remote", "local"] = Field("remote", description="mode of the stations at start")
     local_hold_s: float = Field(10.0, ge=0.0, le=3600.0, description="local mode: hold the last speed this long [s]")
     local_ramp_per_s: float = Field(
@@ -380,6 +389,8 @@ class StationPlcs:
     _hb_last: int = field(init=False, default=0)
     _hb_seen: bool = field(init=False, default=False)
     _hb_age: int = field(init=False, default=0)
+    _hb_wall_s: float | None = field(init=False, default=None)
+    _hb_wall_age_s: float = field(init=False, default=0.0)
     _write_backs: list[WriteBack] = field(init=False, default_factory=list)
     _events: deque[PlcEvent] = field(init=False, default_factory=lambda: deque(maxlen=1024))
 
@@ -409,9 +420,18 @@ class StationPlcs:
         return self._hb_age
 
     @property
+    def heartbeat_age_s(self) -> float:
+        """Wall seconds since the heartbeat last advanced (inf on scans without a wall clock: lockstep)."""
+        return self._hb_wall_age_s
+
+    @property
     def watchdog_expired(self) -> bool:
-        """The heartbeat has not advanced for ``watchdog_cycles`` scans."""
-        return self._hb_age >= self.plc.watchdog_cycles
+        """The heartbeat has not advanced for ``watchdog_cycles`` scans, nor for ``watchdog_min_s`` wall seconds.
+
+        The wall-time floor applies only to scans given a wall clock (a plant on its own clock); in
+        lockstep the watchdog counts scans alone.
+        """
+        return self._hb_age >= self.plc.watchdog_cycles and self._hb_wall_age_s >= self.plc.watchdog_min_s - 1e-9
 
     def status(self) -> tuple[StationStatus, ...]:
         return tuple(
@@ -493,13 +513,28 @@ class StationPlcs:
         return False
 
     def scan_commands(
-        self, t_s: float, dt_s: float, commands: SupervisorCommands, inputs: tuple[StationInputs, ...]
+        self, t_s: float, dt_s: float, commands: SupervisorCommands, inputs: tuple[StationInputs, ...],
+        wall_s: float | None = None,
     ) -> DriveCommand:
-        """Start of a cycle: take the supervisor's commands; the drives' targets for this step."""
+        """Start of a cycle: take the supervisor's commands; the drives' targets for this step.
+
+        ``wall_s``: a monotonic wall clock at this scan (a plant on its own clock), for the watchdog's
+        wall-time floor ``watchdog_min_s``; None (lockstep, the offline study): the watchdog counts scans.
+        """
         if self._heartbeat_advanced(commands.heartbeat):
             self._hb_age = 0
+            self._hb_wall_s = wall_s
+            self._hb_wall_age_s = 0.0
+        elif not self._hb_seen and not self.plc.watchdog_armed_at_start:
+            pass  # not armed yet: no supervisor has been seen
         else:
             self._hb_age += 1
+            if wall_s is None:
+                self._hb_wall_age_s = math.inf  # no clock: the cycle count alone decides
+            else:
+                if self._hb_wall_s is None:  # the first scan on a clock starts the timer
+                    self._hb_wall_s = wall_s
+                self._hb_wall_age_s = wall_s - self._hb_wall_s
         watchdog_expired = self.watchdog_expired
         heartbeat_alive = self._hb_age == 0
         for k, (s, cmd, inp, cfg) in enumerate(
@@ -597,15 +632,17 @@ def station_inputs(out) -> tuple[StationInputs, ...]:
     )
 
 
-def step_with_plcs(plant, plcs: StationPlcs, commands: SupervisorCommands, dt_s: float, viscosity_m2_s: float):
+def step_with_plcs(plant, plcs: StationPlcs, commands: SupervisorCommands, dt_s: float, viscosity_m2_s: float,
+                   wall_s: float | None = None):
     """One cycle of the station side: PLC command scan, model step, returns the new outputs.
 
     The same sequence for the plant process and the offline study, so the two
     cannot drift apart; call :meth:`StationPlcs.scan_interlocks` on the result
-    after any events of the cycle.
+    after any events of the cycle. ``wall_s``: the wall clock of a plant on its
+    own clock (the watchdog's floor), None in lockstep.
     """
     t0 = plant.outputs.time_s
-    drive = plcs.scan_commands(t0, dt_s, commands, station_inputs(plant.outputs))
+    drive = plcs.scan_commands(t0, dt_s, commands, station_inputs(plant.outputs), wall_s)
     for k, running in enumerate(drive.running):
         plant.set_running(k, running)
     plant.set_viscosity(viscosity_m2_s)

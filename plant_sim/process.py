@@ -292,12 +292,17 @@ class PlantCore:
             ),
         )
 
-    def step(self, commands: Mapping[str, object], overruns: int = 0) -> StepResult:
-        """Advance one cycle with the supervisor's ``commands`` (tag name -> engineering value)."""
+    def step(self, commands: Mapping[str, object], overruns: int = 0, wall_s: float | None = None) -> StepResult:
+        """Advance one cycle with the supervisor's ``commands`` (tag name -> engineering value).
+
+        ``wall_s``: the monotonic wall clock of a plant on its own clock, for the station watchdog's
+        wall-time floor (``[plc] watchdog_min_s``); None in lockstep (the watchdog counts cycles).
+        """
         while self._pending:
             self._pending.popleft()()
         dt = self.cycle_s
-        out = step_with_plcs(self.plant, self.plcs, self._supervisor(commands), dt, self.viscosity_at(self.time_s))
+        out = step_with_plcs(self.plant, self.plcs, self._supervisor(commands), dt, self.viscosity_at(self.time_s),
+                             wall_s)
         self.step_count += 1
         fired = self._fire_events(out.time_s)
         self.plcs.scan_interlocks(out.time_s, dt, station_inputs(out))
@@ -514,7 +519,8 @@ class PlantProcess:
 
     # ---------------------------------------------------------------- stepping
     def _step_blocking(self, commands: dict[str, object], overruns: int):
-        result = self.core.step(commands, overruns)
+        # On its own clock the station watchdog is a timer too (max(watchdog_cycles, watchdog_min_s)).
+        result = self.core.step(commands, overruns, None if self.options.lockstep else time.monotonic())
         self._write_truth()
         if self.options.step_delay_s > 0.0:
             time.sleep(self.options.step_delay_s)
@@ -790,6 +796,36 @@ def build(args: argparse.Namespace) -> tuple[PlantCore, ProcessOptions]:
     return core, options
 
 
+def check_listen(options: ProcessOptions) -> None:
+    """Every address the plant will listen on can be bound now; raises ConfigError (one line) if not.
+
+    pymodbus reports a port in use only as a RuntimeError without the address; this names it.
+    Port 0 (any free port) is not checked.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
+    wanted = [("Modbus", options.host, options.port), ("admin", "127.0.0.1", options.admin_port)]
+    if options.opcua and options.opcua_endpoint:
+        u = urlsplit(options.opcua_endpoint)
+        if u.port:
+            wanted.append(("OPC UA", u.hostname or "0.0.0.0", u.port))
+    for what, host, port in wanted:
+        if not port:
+            continue
+        try:
+            infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        except OSError as exc:
+            raise ConfigError(f"plant: cannot listen on {what} {host}:{port}: {exc.strerror or exc}") from None
+        family, kind, proto, _, addr = infos[0]
+        with socket.socket(family, kind, proto) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's servers do
+            try:
+                s.bind(addr)
+            except OSError as exc:
+                raise ConfigError(f"plant: cannot listen on {what} {host}:{port}: {exc.strerror or exc}") from None
+
+
 async def _serve(core: PlantCore, options: ProcessOptions) -> int:
     process = PlantProcess(core, options)
     stop = asyncio.Event()
@@ -798,8 +834,8 @@ async def _serve(core: PlantCore, options: ProcessOptions) -> int:
         loop.add_signal_handler(sig, stop.set)
     try:
         info = await process.start()
-    except OSError as exc:
-        print(f"plant: cannot listen: {exc}", file=sys.stderr)
+    except (OSError, RuntimeError) as exc:  # pymodbus: RuntimeError("Could not start listen ...")
+        print(f"plant: cannot listen on {options.host}:{options.port} or its other ports: {exc}", file=sys.stderr)
         await process.stop()
         return 2
     print(json.dumps(info), flush=True)
@@ -818,8 +854,11 @@ def run(args: argparse.Namespace) -> int:
     logging.getLogger("asyncua").setLevel(logging.ERROR)  # NoSecurity on loopback: its warnings are expected
     try:
         core, options = build(args)
+        check_listen(options)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
+        from oilpipe.cliutil import one_line
+
+        print(one_line(str(exc)), file=sys.stderr)
         return 2
     return asyncio.run(_serve(core, options))
 

@@ -53,6 +53,12 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             sub = await op.create_subscription(50, events)
             await sub.subscribe_events(op.nodes.server, [ua.ObjectIds.ExclusiveLimitAlarmType,
                                                          ua.ObjectIds.OffNormalAlarmType])
+            # Pipeline is an event notifier too (below Server in the notifier tree).
+            pipeline = await pipeline_node(op, "")
+            assert (await pipeline.read_event_notifier()) == {ua.EventNotifier.SubscribeToEvents}
+            on_pipeline = Events()
+            psub = await op.create_subscription(50, on_pipeline)
+            await psub.subscribe_events(pipeline, ua.ObjectIds.AlarmConditionType)
             changes = Changes()
             vsub = await viewer.create_subscription(50, changes)
             await vsub.subscribe_data_change(await pipeline_node(viewer, "Flow"))
@@ -70,8 +76,22 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             assert e.SourceNode == (await pipeline_node(op, "Stations/NPS1/DischargePressure")).nodeid
             cond = op.get_node(e.NodeId)
             assert cond.nodeid == (await pipeline_node(op, "Alarms/NPS1DifferentialHigh")).nodeid
-            assert await (await pipeline_node(op, "Alarms/NPS1DifferentialHigh/Active")).read_value() is True
+            # A real condition instance: its type, its state variables, its methods, HasCondition from Pipeline.
+            assert (await cond.read_type_definition()) == ua.NodeId(ua.ObjectIds.ExclusiveLimitAlarmType)
+            assert await (await cond.get_child(["0:ActiveState", "0:Id"])).read_value() is True
+            assert await (await cond.get_child(["0:AckedState", "0:Id"])).read_value() is False
+            assert await (await cond.get_child(["0:EnabledState", "0:Id"])).read_value() is True
+            assert await (await cond.get_child("0:EventId")).read_value() == e.EventId
+            assert await (await cond.get_child("0:HighHighLimit")).read_value() == pytest.approx(35.0)
+            methods = {(await m.read_browse_name()).Name for m in await cond.get_methods()}
+            assert {"Acknowledge", "Enable", "Disable", "AddComment"} <= methods
+            conditions = await pipeline.get_referenced_nodes(refs=ua.ObjectIds.HasCondition)
+            assert cond.nodeid in {n.nodeid for n in conditions} and len(conditions) == len(rig.server.defs)
+            assert [x.EventId for x in on_pipeline.named("NPS1DifferentialHigh")] == [e.EventId]
             assert not events.named("FallbackActive")
+            # The alarm went to the service historian's event log too (the desk's events).
+            assert any(ev.kind == "dispatch_alarm" and ev.data["alarm"] == "NPS1DifferentialHigh"
+                       and ev.data["active"] for ev in rig.events)
 
             # A fault injected: both flow meters drop out -> stale Flow, Fallback (hold), SensorBad. (One
             # meter alone is replaced by the other and the pump curves: Auto goes on.)
@@ -110,10 +130,14 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             acked = events.named("FallbackActive")[-1]
             assert getattr(acked, "AckedState/Id") is True and getattr(acked, "ActiveState/Id") is True
             assert acked.ClientUserId == "otto" and acked.Comment.Text == "seen, on it"
-            with pytest.raises(UaStatusCodeError) as exc:
-                await op.get_node(fb[0].NodeId).call_method(
-                    ACK, ua.Variant(acked.EventId, ua.VariantType.ByteString), ua.LocalizedText("again"))
-            assert exc.value.code == ua.StatusCodes.BadConditionBranchAlreadyAcked
+            # Twice with the same EventId (or with the acknowledgement's own): already acknowledged.
+            for again in (fb[0].EventId, acked.EventId):
+                with pytest.raises(UaStatusCodeError) as exc:
+                    await op.get_node(fb[0].NodeId).call_method(
+                        ACK, ua.Variant(again, ua.VariantType.ByteString), ua.LocalizedText("again"))
+                assert exc.value.code == ua.StatusCodes.BadConditionBranchAlreadyAcked
+            assert any(ev.kind == "dispatch_alarm" and ev.data["transition"] == "acknowledged"
+                       and ev.user == "otto" and ev.data["alarm"] == "FallbackActive" for ev in rig.events)
 
             # ConditionRefresh replays the retained conditions to a (re)connecting client.
             before = {n: len(events.named(n)) for n in ("NPS1DifferentialHigh", "FallbackActive", "SensorBad")}
@@ -133,7 +157,6 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             assert events.named("FallbackActive")[-1].Retain is False  # cleared and acknowledged
             flow_dv = await flow_node.read_data_value(raise_on_bad_status=False)
             assert flow_dv.StatusCode.is_good()
-            pipeline = await pipeline_node(op, "")
             n = await pipeline.call_method(await pipeline_node(op, "AcknowledgeAll"))
             assert n == 2  # SensorBad and NPS1DifferentialHigh
             await asyncio.sleep(0.3)
@@ -143,15 +166,14 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
                        for r in rig.server.audit)
 
             # The service reports the plant link down: PlantLinkLost, the measurements Uncertain.
-            rig.server.set_plant_link(False)
-            await rig.server.publish(rig.results[-1])  # what the service does without a fresh result
+            await rig.publish_again(link_up=False)  # what the service does without a fresh result
             await asyncio.sleep(0.3)
             lost = events.named("PlantLinkLost")
             assert len(lost) == 1 and lost[0].Severity == 900 and getattr(lost[0], "ActiveState/Id") is True
             assert (await flow_node.read_data_value(raise_on_bad_status=False)).StatusCode.value \
                 == ua.StatusCodes.UncertainLastUsableValue
             assert await (await pipeline_node(viewer, "PlantLinkOk")).read_value() is False
-            rig.server.set_plant_link(True)
+            rig.desk.set_plant_link(True)
             await settle(rig, 1)
             assert getattr(events.named("PlantLinkLost")[-1], "ActiveState/Id") is False
             assert (await flow_node.read_data_value(raise_on_bad_status=False)).StatusCode.is_good()
@@ -176,6 +198,7 @@ def test_alarms_events_acknowledge_stale_values_and_history(tmp_path):
             assert [dv.Value.Value for dv in state_hist][-3:] == ["Auto", "Fallback", "Auto"]
             # History is readable, never writable.
             await sub.delete()
+            await psub.delete()
             await vsub.delete()
         finally:
             await op.disconnect()

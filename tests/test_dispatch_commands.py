@@ -96,13 +96,18 @@ def test_operator_setpoint_is_followed_and_bad_writes_change_nothing(tmp_path):
             # The operator's setpoint: accepted, ramped at the configured rate, and the plant follows.
             assert await write_status(sp_op, ua.Variant(0.60, dbl)) == S.Good
             assert await sp_op.read_value() == pytest.approx(0.60)
-            # A second change at once is refused: setpoint changes are rate-limited.
+            # Right after it: the range is judged first (5.0 is out of range whenever it comes) ...
+            assert await write_status(sp_op, ua.Variant(5.0, dbl)) == S.BadOutOfRange
+            # ... then the rate: a second change in the same model second is refused.
             assert await write_status(sp_op, ua.Variant(0.62, dbl)) == S.BadTooManyOperations
             await rig.step()
+            # setpoint_min_interval_s is model time: one 2 s cycle later (a few ms of wall time) it is accepted.
+            assert await write_status(sp_op, ua.Variant(0.60, dbl)) == S.Good
             step_per_cycle = 0.05 * rig.cycle_s / 60.0
-            assert rig.core.op.setpoint_m3_s == pytest.approx(0.55 + step_per_cycle)
+            await rig.step()
+            assert rig.core.op.setpoint_m3_s == pytest.approx(0.55 + 2 * step_per_cycle)
             active = await pipeline_node(viewer, "FlowSetpointActive")
-            assert await active.read_value() == pytest.approx(0.55 + step_per_cycle)
+            assert await active.read_value() == pytest.approx(0.55 + 2 * step_per_cycle)
             await rig.step(400)  # 800 s: 60 s of ramp, then the PID settles
             assert rig.core.op.setpoint_m3_s == pytest.approx(0.60)
             assert rig.out.flow_m3_s == pytest.approx(0.60, abs=0.006)
@@ -124,7 +129,7 @@ def test_operator_setpoint_is_followed_and_bad_writes_change_nothing(tmp_path):
             assert any(r.user == "vera" and not r.accepted and "BadUserAccessDenied" in r.detail for r in audit)
             assert any(r.user == "otto" and r.action == "setpoint" and not r.accepted and "outside" in r.detail
                        for r in audit)
-            assert any(r.user == "erik" and r.action == "write Tuning/SetpointRampRate" and r.accepted for r in audit)
+            assert any(r.user == "erik" and r.action == "ramp_rate" and r.accepted for r in audit)
             # The dispatch server's own decisions go to its listeners too (the handle's to the handle's).
             assert any(r.user == "vera" and not r.accepted for r in own)
             assert not any(r.action == "setpoint" for r in own)
@@ -191,7 +196,12 @@ def test_start_from_stopped_runs_the_startup_to_auto_and_stop_stops(tmp_path):
             state = await pipeline_node(op, "ControlState")
             assert await state.read_value() == "Stopped"
             pipeline = await pipeline_node(op, "")
-            await pipeline.call_method(await pipeline_node(op, "Start"))
+            start = await pipeline_node(op, "Start")
+            await pipeline.call_method(start)
+            # A second Start before the next cycle is refused, not dropped silently.
+            assert await call_status(pipeline, start) == S.BadInvalidState
+            assert any(r.value == "'start'" and not r.accepted and "waiting for the next cycle" in r.detail
+                       for r in rig.server.audit)
             await rig.step()
             assert await state.read_value() == "Starting"
             assert await (await pipeline_node(op, "OperationMode")).read_value() == "sequence"
@@ -209,6 +219,46 @@ def test_start_from_stopped_runs_the_startup_to_auto_and_stop_stops(tmp_path):
             assert rig.out.flow_m3_s < 0.02  # coasting down
             assert any(r.user == "otto" and r.value == "'start'" and r.accepted for r in rig.server.audit)
         finally:
+            await op.disconnect()
+            await rig.stop()
+
+    asyncio.run(main())
+
+
+def test_apply_lineup_refused_then_the_advised_one_applied(tmp_path):
+    """A setpoint the running line-up cannot hold: the controller advises one, an operator applies it with
+    ApplyLineup; refused (with the reason) when nothing is advised, and for a viewer."""
+    async def main():
+        rig = await Rig(tmp_path).start()
+        op = await connect(rig, "otto")
+        viewer = await connect(rig, "vera")
+        try:
+            await rig.step(10)
+            pipeline, apply = await pipeline_node(op, ""), await pipeline_node(op, "ApplyLineup")
+            arg = ua.Variant("", ua.VariantType.String)
+            assert await (await pipeline_node(op, "Lineup/Active")).read_value() == "NPS1+NPS2"
+            assert "NPS1" in await (await pipeline_node(op, "Lineup/Ranges")).read_value()
+            assert await call_status(pipeline, apply, arg) == S.BadInvalidState  # nothing advised
+            # 0.45 m3/s lies below both stations' range at 4e-6 m2/s; NPS-1 alone holds it.
+            await (await pipeline_node(op, "FlowSetpoint")).write_value(ua.Variant(0.45, ua.VariantType.Double))
+            for _ in range(60):
+                await rig.step(5)
+                if await (await pipeline_node(op, "Lineup/Advised")).read_value() == "NPS1":
+                    break
+            assert await (await pipeline_node(op, "Lineup/Advised")).read_value() == "NPS1"
+            assert rig.core.planner.lineup == (0, 1)  # advised, not applied: lineup.mode is "advise"
+            v_pipeline, v_apply = await pipeline_node(viewer, ""), await pipeline_node(viewer, "ApplyLineup")
+            assert await call_status(v_pipeline, v_apply, arg) == S.BadUserAccessDenied
+            out = await pipeline.call_method(apply, arg)
+            assert "NPS1+NPS2 -> NPS1" in out
+            await rig.step(2)
+            assert "NPS1" in await (await pipeline_node(op, "Lineup/Change")).read_value()
+            await rig.step(80)  # the change takes change_duration_s (120 s)
+            assert rig.core.planner.lineup == (0,)
+            assert await (await pipeline_node(op, "Lineup/Active")).read_value() == "NPS1"
+            assert not rig.core.run[1]
+        finally:
+            await viewer.disconnect()
             await op.disconnect()
             await rig.stop()
 

@@ -4,9 +4,11 @@ Imported by the other ``test_dispatch_*`` modules (pytest puts ``tests/`` on
 the path); its own tests check the rig itself. The cycle is the service's:
 ``handle.apply_pending``, sensors and station PLC states, ``core.step``, the PLCs' command
 scan and the plant step (as ``oilpipe.study``),
-``handle.publish``, ``server.publish``, on a simulated clock (2 s a cycle)
-that runs as fast as asked. Clients are real asyncua clients over
-127.0.0.1 with certificates made here, in ``tmp_path``.
+``handle.publish``, the operator desk's alarms and snapshot, ``server.publish``,
+on a simulated clock (2 s a cycle) that runs as fast as asked. In the service
+the desk and the server are in two processes joined by the channel; here the
+server's commands reach the desk directly (``Rig.request``). Clients are real
+asyncua clients over 127.0.0.1 with certificates made here, in ``tmp_path``.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from controller.core import ControlCore, CycleResult
 from controller.modes import Mode
 from controller.service.dispatch import DispatchServer
 from controller.service.dispatch_config import DispatchConfig, load_dispatch_config
+from controller.service.dispatch_desk import OperatorDesk
 from controller.service.dispatch_users import UserRecord, hash_password, write_users
 from controller.service.handle import ControllerHandle
 from controller.settings import ControllerSettings
@@ -108,9 +111,10 @@ def rig_config(tmp: Path, port: int, **overrides) -> DispatchConfig:
     hist = base.history.model_copy(update={"database": tmp / "data" / "history.sqlite", **overrides.pop("history", {})})
     cmds = base.commands.model_copy(update=overrides.pop("commands", {}))
     alarms = base.alarms.model_copy(update=overrides.pop("alarms", {}))
+    limits = base.limits.model_copy(update=overrides.pop("limits", {}))
     return base.model_copy(update={"endpoint": f"opc.tcp://127.0.0.1:{port}/oilpipe/controller",
                                    "security": sec, "history": hist, "commands": cmds, "alarms": alarms,
-                                   **overrides})
+                                   "limits": limits, **overrides})
 
 
 class Rig:
@@ -144,8 +148,13 @@ class Rig:
         self.heartbeat = 0
         self.sensors = Sensors(noise or NoiseConfig(seed=7), measurement_names(self.plant_cfg.pipeline))
         self.handle = ControllerHandle(self.core)
-        self.server = DispatchServer(self.handle, self.plant_cfg, self.config)
         self.t = 0.0
+        self.events: list = []
+        """The historian events the desk raised (alarm changes, acknowledgements)."""
+        self.desk = OperatorDesk(self.core, self.handle, self.plant_cfg, self.config, lambda: self.t,
+                                 self.events.append)
+        self.server = DispatchServer(self.request, self.plant_cfg, self.config, self.desk.static())
+        self.handle.add_audit_listener(self.server.audit.append)
         self.out = self.plant.outputs
         self.results: list[CycleResult] = []
         self._loop_task: asyncio.Task | None = None
@@ -172,7 +181,8 @@ class Rig:
             self.out = step_with_plcs(self.plant, self.plcs, commands, self.cycle_s, self.nu)
             self.plcs.scan_interlocks(self.out.time_s, self.cycle_s, station_inputs(self.out))
             self.handle.publish(res, overrun=False)
-            await self.server.publish(res)
+            self.desk.publish(res, self.events)
+            await self.server.publish(self.desk.snapshot(self.handle.cycle_count, res))
             self.results.append(res)
             self.t += self.cycle_s
         assert res is not None
@@ -187,6 +197,17 @@ class Rig:
             if k % yield_every == 0:
                 await asyncio.sleep(0)
         raise AssertionError(f"condition not reached in {max_cycles} cycles (mode {self.core.modes.mode})")
+
+    async def request(self, doc: dict) -> dict:
+        """What the channel does in the service: the command to the desk, its answer back."""
+        return self.desk.execute(doc)
+
+    async def publish_again(self, link_up: bool) -> None:
+        """What the service does without a fresh result: the last one again, with its view of the link."""
+        self.desk.set_plant_link(link_up)
+        self.desk.publish(None, self.events)
+        snap = self.desk.snapshot(self.handle.cycle_count, None)
+        await self.server.publish(snap)
 
     def run_in_background(self, period_s: float) -> None:
         """Cycle every ``period_s`` of wall time (the simulated clock still advances cycle_s a cycle)."""
@@ -209,12 +230,34 @@ class Rig:
         await self.server.stop()
 
 
+def bind_source(client: Client, source: str) -> Client:
+    """Make the client connect from ``source`` (any 127.x.y.z is this machine): one client address of many."""
+    from asyncua.client.ua_client import UaClientState
+
+    uac = client.uaclient
+
+    async def connect_socket(host: str, port: int) -> None:
+        uac._set_state(UaClientState.CONNECTING)
+        try:
+            await asyncio.wait_for(asyncio.get_running_loop().create_connection(
+                uac._make_protocol, host, port, local_addr=(source, 0)), uac._timeout)
+        except BaseException:
+            uac._set_state(UaClientState.DISCONNECTED)
+            raise
+        uac._set_state(UaClientState.SOCKET_OPEN)
+
+    uac.connect_socket = connect_socket
+    return client
+
+
 async def connect(rig: Rig, user: str | None, password: str | None = None, *,
                   cert: Path | None = None, key: Path | None = None,
                   policy=security_policies.SecurityPolicyBasic256Sha256,
                   mode: ua.MessageSecurityMode = ua.MessageSecurityMode.SignAndEncrypt,
-                  timeout: float = 10.0) -> Client:
+                  timeout: float = 10.0, source: str | None = None) -> Client:
     client = Client(rig.url, timeout=timeout)
+    if source is not None:
+        bind_source(client, source)
     client.application_uri = CLIENT_URI
     await client.set_security(policy, str(cert or rig.pki.client_cert), str(key or rig.pki.client_key),
                               server_certificate=str(rig.pki.server_cert), mode=mode)

@@ -45,7 +45,8 @@ def test_node_opcua_browses_units_and_refused_writes(tmp_path):
     assert npm and node, "node and npm are part of the test environment"
 
     async def main():
-        rig = await Rig(tmp_path).start()
+        # dp margin 10 bar: NPS1's differential alarm is active at the operating point (a condition to ack).
+        rig = await Rig(tmp_path, alarms={"dp_margin_bar": 10.0}).start()
         rig.run_in_background(0.1)  # the cycle goes on while the other client works
         try:
             code, out, err = await run(npm, "install", "--cache", str(NODE_DIR / ".npm-cache"), "--no-audit",
@@ -62,8 +63,9 @@ def test_node_opcua_browses_units_and_refused_writes(tmp_path):
                 "operator": {"user": "otto", "password": PASSWORDS["otto"]},
                 "viewer": {"user": "vera", "password": PASSWORDS["vera"]},
                 "paths": [f"Stations/{s}/{v}" for s in ("NPS1", "NPS2") for v in STATION],
+                "activeAlarm": "NPS1DifferentialHigh", "setpoints": [0.57, 0.58],
             }
-            code, out, err = await run(node, "check.mjs", json.dumps(cfg), cwd=NODE_DIR, timeout=90)
+            code, out, err = await run(node, "check.mjs", json.dumps(cfg), cwd=NODE_DIR, timeout=180)
             return code, out, err
         finally:
             await rig.stop()
@@ -92,3 +94,28 @@ def test_node_opcua_browses_units_and_refused_writes(tmp_path):
     assert report["setpointAfter"] == report["setpointBefore"]
     assert "BadTooManySessions" in report["secondSession"]  # one session per connection
     assert report["calls"] == {"setModeTurbo": "BadInvalidArgument", "viewerStop": "BadUserAccessDenied"}
+    # BuildInfo: the project's name and version from its package metadata; profiles; history capabilities.
+    from importlib.metadata import version
+
+    assert report["buildInfo"]["productName"] == "oilpipe"
+    assert report["buildInfo"]["softwareVersion"] == version("oilpipe") == report["buildInfo"]["buildNumber"]
+    assert report["buildInfo"]["manufacturerName"] == "oilpipe" and report["buildInfo"]["productUri"] == "urn:oilpipe"
+    assert "http://opcfoundation.org/UA-Profile/Server/HistoricalRawData" in report["serverProfiles"]
+    assert report["historyCapabilities"]["accessHistoryDataCapability"] is True
+    assert report["historyCapabilities"]["maxReturnDataValues"] > 0
+    # Conditions: real AlarmConditionType subtypes, browsed from Pipeline, acknowledged once with an EventId.
+    c = report["conditions"]
+    assert "NPS1DifferentialHigh" in c["names"] and "FallbackActive" in c["names"] and len(c["names"]) == 11
+    assert set(c["types"]) <= {"ns=0;i=9341", "ns=0;i=10637"}  # ExclusiveLimitAlarmType, OffNormalAlarmType
+    assert {"EnabledState", "ActiveState", "AckedState", "Acknowledge", "Retain", "Severity", "HighHighLimit",
+            "LimitState"} <= set(c["children"])
+    assert c["eventNotifier"] == 1 and c["refresh"] == "Good"
+    assert c["event"] == {"retain": True, "acked": False, "active": True}
+    assert c["ack"] == "Good" and c["ackAgain"] == "BadConditionBranchAlreadyAcked"
+    assert c["ackedAfter"] is True and c["ackEvent"] is True
+    # History: both accepted setpoint writes in a time-range HistoryRead, each with its timestamps.
+    h = report["history"]
+    assert h["writes"] == ["Good", "Good"] and h["status"] == "Good"
+    written = [v for v in h["values"] if v["value"] in (0.57, 0.58)]
+    assert [v["value"] for v in written] == [0.57, 0.58], h["values"]
+    assert all(v["source"] and v["server"] and v["status"] == "Good" for v in written)

@@ -104,11 +104,15 @@ def test_secure_endpoints_users_and_certificates(tmp_path):
             finally:
                 await eng.disconnect()
 
-            # Three failed logins lock the user out, even with the right password then.
+            # Three failed logins lock the user name out, even with the right password then, from every
+            # address but the ones the user signed in from (127.0.0.1 here): a guesser does not lock the
+            # operator's own station out.
             for _ in range(3):
-                assert await refused(connect(rig, "vera", "guess")) == S.BadUserAccessDenied
-            assert await refused(connect(rig, "vera")) == S.BadUserAccessDenied
-            c = await connect(rig, "otto")  # other users are not affected
+                assert await refused(connect(rig, "vera", "guess", source="127.0.0.7")) == S.BadUserAccessDenied
+            assert await refused(connect(rig, "vera", source="127.0.0.8")) == S.BadUserAccessDenied
+            c = await connect(rig, "vera")  # her own station
+            await c.disconnect()
+            c = await connect(rig, "otto", source="127.0.0.8")  # other users are not affected
             await c.disconnect()
         finally:
             await rig.stop()

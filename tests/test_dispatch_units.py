@@ -89,15 +89,22 @@ def test_alarm_book_states_and_acknowledge():
     assert s.active and not s.acked and s.retain
     assert book.update({"A": Verdict(True, 600, "near, fresher", "High")}, 2.0) == []  # same state, no event
     assert book.update({"A": Verdict(True, 900, "above", "HighHigh")}, 3.0) == ["A"]  # escalation
-    s.event_id = b"e1"
+    e1 = s.new_event()
     assert book.acknowledge("A", b"other", "otto") == "event_id"
-    assert book.acknowledge("A", b"e1", "otto", "on it") == "ok"
-    assert book.acknowledge("A", b"e1", "otto") == "already"
+    assert book.acknowledge("A", e1, "otto", "on it") == "ok"
+    e2 = s.new_event()  # the acknowledgement's own event
+    # Again, with the same EventId or the acknowledgement's: already acknowledged (not an unknown EventId).
+    assert book.acknowledge("A", e1, "otto") == "already"
+    assert book.acknowledge("A", e2, "otto") == "already"
+    assert book.acknowledge("A", b"never", "otto") == "event_id"
     assert book.update({"A": None}, 4.0) == []  # not judged this cycle: the state stays
     assert book.update({"A": Verdict(False)}, 5.0) == ["A"]
     assert not s.active and s.acked and not s.retain
     assert book.update({"A": Verdict(True, 600, "near", "High")}, 6.0) == ["A"]
     assert not book.states["A"].acked  # a new activation needs a new acknowledgement
+    e3 = s.new_event()
+    assert book.acknowledge("A", e2, "otto") == "event_id"  # an older event of an unacknowledged condition
+    assert book.acknowledge("A", e3, "otto") == "ok"
     assert book.acknowledge("B", None, "otto") == "unknown"
 
 

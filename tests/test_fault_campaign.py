@@ -262,11 +262,14 @@ def test_a_station_stopped_locally_is_accepted_not_fought(rig_factory, tmp_path)
     rows = rig.judge()
     alarms = [e["message"] for e in read_events(rig.db, "alarm")]
     assert "NPS2 stopped locally" in alarms
-    stops = [e for e in read_events(rig.db, "mode_change") if e["data"]["to"] == "Stopping"]
-    assert stops and stops[0]["data"]["reason"] == "station NPS2 stopped locally"
+    modes = read_events(rig.db, "mode_change")
+    # Accepted: the line goes on with NPS-1 alone (it holds a flow within every limit), not stopped.
+    assert not [e for e in modes if e["data"]["to"] == "Stopping"]
+    replan = [e for e in modes if e["data"]["reason"].startswith("station NPS2 stopped locally: running on NPS1")]
+    assert replan, modes
     # Never a fight: after the stop the controller never commands NPS-2 to run, and the plant refused
     # no run command from it.
-    after = [r for r in rows if r["t_s"] > stops[0]["t_s"]]
+    after = [r for r in rows if r["t_s"] > replan[0]["t_s"]]
     assert after and all(r["run_2"] == 0 and r["speed_cmd_2"] == 0.0 for r in after)
     refused = [e for e in _events(rig.event_log) if e["kind"] == "write_refused"]
     assert refused == [], refused

@@ -176,13 +176,16 @@ def test_retuned_pid_holds_the_limits_and_the_mpc_beats_it(runs):
 
 
 def test_designs_on_the_lumped_model_fall_short_on_the_moc_and_the_safety_layer_holds_them(runs):
-    # The default tuning (PID with theta = 2 s, MPC on the rigid-column model) oscillates with the wave
+    # The default tuning (PID with theta = 2 s, MPC on the rigid-column model) swings with the wave
     # delays; without the safety layer the swing took NPS-2's suction below 8 bar until its PLC tripped
-    # it. The last word now holds every limit and the line keeps running, far from the band.
-    for ctl in ("pid", "mpc"):
+    # it. The last word now holds every limit and the line keeps running; the PID re-tuned on the
+    # line-up map at the estimated viscosity and the MPC's learned meter noise damp the swing (measured:
+    # IAE 4.8 and 4.5 m3 against 3.5 and 1.6 m3 of the wave designs), still short of the designs for it.
+    for ctl, ratio in (("pid", 1.2), ("mpc", 2.0)):
         rec, m = runs[("default", ctl)]
-        assert m["iae_m3"] > 4 * runs[("moc", ctl)][1]["iae_m3"]
-        assert m["time_outside_band_s"] > 400.0
+        good = runs[("moc", ctl)][1]
+        assert m["iae_m3"] > ratio * good["iae_m3"]
+        assert m["time_outside_band_s"] > good["time_outside_band_s"]
         assert m["limit_violation_cycles"] == 0
         assert m["min_nps2_suction_bar"] > CFG.pipeline.stations[1].suction_pressure_min_bar
         assert not any(tr["to"] == "Stopping" for tr in rec.transitions)

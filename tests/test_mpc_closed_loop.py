@@ -71,7 +71,12 @@ def test_viscosity_jump_stays_in_band_and_holds_every_limit():
     _limits_held(rows)
     assert all(o.status == "ok" for *_, o in rows)
     assert all(all(k in o.diagnostics for k in REQUIRED) for *_, o in rows)
-    assert all(o.diagnostics["qp_status"] == "solved" and o.diagnostics["fallback_rung"] == 0 for *_, o in rows)
+    # The filter started from the meter averages settle_updates samples first, holding the speeds; then
+    # every cycle is a solved QP on rung 0.
+    settle = ctl.settings.kalman.settle_updates
+    assert all(o.speeds == rows[0][3].speeds for *_, o in rows[:settle])
+    assert all(o.diagnostics["qp_status"] == "solved" and o.diagnostics["fallback_rung"] == 0
+               for *_, o in rows[settle:])
     d = np.array([o.diagnostics["disturbance_estimate_m3_s"] for *_, o in rows])
     t = np.array([r[0] for r in rows])
     # The jump lowers the flow: the disturbance estimate goes negative within about a minute, and stays.

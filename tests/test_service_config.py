@@ -121,8 +121,24 @@ def test_metrics_page_has_the_figures():
     assert 'oilpipe_controller_mode{mode="Auto"} 0' in text
     assert 'oilpipe_controller_fallback_active{kind="hold"} 1' in text
     assert 'oilpipe_controller_link_failures_total{category="timeout"} 3' in text
-    assert 'oilpipe_controller_cycle_duration_seconds{quantile="0.99"} 0.012' in text
-    assert "# TYPE oilpipe_controller_cycle_duration_seconds summary" in text
+    # Histograms with cumulative buckets (prometheus_client's exposition, parsed by its own parser).
+    from prometheus_client.parser import text_string_to_metric_families
+
+    families = {f.name: f for f in text_string_to_metric_families(text)}
+    cycle = families["oilpipe_controller_cycle_duration_seconds"]
+    assert cycle.type == "histogram"
+    buckets = {s.labels["le"]: s.value for s in cycle.samples if s.name.endswith("_bucket")}
+    assert buckets["0.01"] == 1 and buckets["0.025"] == 3 and buckets["+Inf"] == 3  # 0.010 <= 0.01 < 0.011, 0.012
+    assert list(buckets.values()) == sorted(buckets.values())  # cumulative
+    jitter = families["oilpipe_controller_start_jitter_seconds"]
+    assert {s.labels.get("le"): s.value for s in jitter.samples if s.name.endswith("_bucket")}["0.001"] == 3
+    assert families["oilpipe_controller_cycles"].type == "counter"
+    build = families["oilpipe_build_info"].samples[0]  # an info metric: a gauge of 1 in the text format
+    assert build.value == 1 and build.labels["version"] == __import__("importlib.metadata").metadata.version("oilpipe")
+    # Names follow the Prometheus conventions: base units, _total counters, no summaries.
+    for f in families.values():
+        assert f.type in ("counter", "gauge", "histogram"), f.name
+        assert not any(u in f.name for u in ("_ms", "_milliseconds", "_bar", "_mib")), f.name
 
 
 def test_warm_restart_state_round_trip_and_age(tmp_path):

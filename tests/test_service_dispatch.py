@@ -26,12 +26,23 @@ def procs(tmp_path):
 
 async def read_dispatch(endpoint: str) -> dict:
     client = Client(endpoint, timeout=5)
-    async with client:
+    deadline = asyncio.get_running_loop().time() + 60
+    while True:  # the dispatch process builds its server while the service takes the plant over
+        try:
+            await client.connect()
+            break
+        except (OSError, TimeoutError):
+            if asyncio.get_running_loop().time() > deadline:
+                raise
+            await asyncio.sleep(0.2)
+    try:
         ns = await client.get_namespace_index(NAMESPACE_URI)
         out = {}
         for path in ("ControlState", "Flow", "Stations.NPS1.SpeedCommand"):
             out[path] = await client.get_node(ua.NodeId(f"Pipeline.{path}", ns)).read_value()
         return out
+    finally:
+        await client.disconnect()
 
 
 def test_dispatch_server_runs_inside_the_service(procs, tmp_path):
@@ -82,8 +93,9 @@ def test_a_dispatch_server_that_cannot_start_does_not_stop_control(procs, tmp_pa
     ctl = procs.controller(cfg, "--controller", "pid")
     db = tmp_path / "historian.sqlite"
     wait_until(lambda: db.exists() and len(read_cycles(db)) >= 20, 60, 0.2, "20 cycles without the dispatch server")
+    alarms = wait_until(lambda: [e for e in read_events(db, "alarm") if e["data"].get("alarm") == "dispatch"], 60,
+                        0.2, "the dispatch alarm")
     assert ctl.alive
-    alarms = [e for e in read_events(db, "alarm") if e["data"].get("alarm") == "dispatch"]
-    assert alarms and alarms[0]["message"].startswith("dispatch server did not start")
+    assert alarms[0]["message"].startswith("dispatch server did not start")
     assert all(r["healthy"] for r in read_cycles(db))
     squatter.close()

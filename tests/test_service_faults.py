@@ -179,7 +179,12 @@ def test_failing_qp_walks_the_ladder_to_the_pid_and_back(procs, tmp_path):
     modes = read_events(db, "mode_change")
     to_pid = [e for e in modes if e["data"]["to"] == "Fallback"]
     assert to_pid and all(e["data"]["reason"] == "MPC fallback ladder reached the PID" for e in to_pid)
-    assert to_pid[0]["t_s"] <= 10.0
+    # The filter started from the meter averages settle_updates samples (holding the speeds) before the
+    # first QP; then a few held cycles on the ladder.
+    from controller.settings import ControllerSettings
+
+    settle_s = ControllerSettings().adaptive.kalman.settle_updates * 2.0
+    assert to_pid[0]["t_s"] <= settle_s + 10.0
     assert any(e["data"]["reason"].startswith("recovered from: MPC fallback ladder") for e in modes)
     pid_rows = [r for r in rows if r["mode"] == "Fallback"]
     assert len(pid_rows) > 100 and all(r["fallback_kind"] == "pid" for r in pid_rows)
@@ -292,7 +297,8 @@ def test_controller_killed_and_restarted_takes_over_warm(procs, tmp_path):
 
 
 def test_station_trip_reaches_the_core_through_the_tags(procs, tmp_path):
-    """NPS2 trips (scenario, plant side): its state bit reaches the core, which stops the line under control."""
+    """NPS2 trips (scenario, plant side): its state bit reaches the core, which re-plans onto NPS1 alone (the
+    PID on NPS1's map: the MPC's design needs both stations) instead of stopping the line."""
     from controller.settings import ControllerSettings
     from oilpipe.study import run_scenario
 
@@ -300,13 +306,16 @@ def test_station_trip_reaches_the_core_through_the_tags(procs, tmp_path):
                         '[[events]]\nkind = "station_trip"\nt_s = 60.0\nstation = "NPS2"\n')
     db = run_to_end(procs, tmp_path, sc, "--controller", "mpc")
     rows = read_cycles(db)
-    stops = [e for e in read_events(db, "mode_change") if e["data"]["to"] == "Stopping"]
-    assert stops and stops[0]["data"]["reason"] == "station NPS2 tripped"
+    modes = read_events(db, "mode_change")
+    assert not [e for e in modes if e["data"]["to"] == "Stopping"]
+    replan = [e for e in modes if e["data"]["to"] == "Fallback"]
+    assert replan and replan[0]["data"]["reason"].startswith("station NPS2 tripped: running on NPS1 ("), replan
     assert "NPS2 tripped" in [e["message"] for e in read_events(db, "alarm")]
-    after = [r for r in rows if r["t_s"] > stops[0]["t_s"]]
-    assert after and all(r["mode"] == "Stopping" for r in after)
-    assert_speeds_in_range([r for r in rows if r["t_s"] < stops[0]["t_s"]])
-    assert all(0.0 <= r["speed_cmd_1"] <= SPEED_MAX[0] and 0.0 <= r["speed_cmd_2"] <= SPEED_MAX[1] for r in after)
+    after = [r for r in rows if r["t_s"] > replan[0]["t_s"]]
+    assert after and all(r["mode"] == "Fallback" for r in after)
+    assert_speeds_in_range([r for r in rows if r["t_s"] < replan[0]["t_s"]])
+    # NPS-1 goes on within its range; nothing is commanded to the tripped station.
+    assert all(0.0 < r["speed_cmd_1"] <= SPEED_MAX[0] and r["speed_cmd_2"] == 0.0 for r in after)
     # The same run as the offline study, mode by mode.
     scenario = load_scenario(sc)
     rec, check = replay_study_record(db, scenario, PLANT, "mpc")

@@ -98,9 +98,10 @@ async def read_alarm(endpoint: str, name: str) -> tuple[bool, str]:
     client = Client(endpoint, timeout=5)
     async with client:
         ns = await client.get_namespace_index(NAMESPACE_URI)
-        active = await client.get_node(ua.NodeId(f"Pipeline.Alarms.{name}.Active", ns)).read_value()
-        message = await client.get_node(ua.NodeId(f"Pipeline.Alarms.{name}.Message", ns)).read_value()
-        return active, message
+        cond = client.get_node(ua.NodeId(f"Pipeline.Alarms.{name}", ns))  # an AlarmConditionType instance
+        active = await (await cond.get_child(["0:ActiveState", "0:Id"])).read_value()
+        message = await (await cond.get_child("0:Message")).read_value()
+        return active, message.Text if isinstance(message, ua.LocalizedText) else message
 
 
 def dispatch_toml(tmp, endpoint: str):

@@ -155,7 +155,7 @@ class ProcessSet:
 
     def plant(self, scenario: Path, lockstep: bool = True, port: int = 0, opcua_endpoint: str | None = None,
               time_scale: float | None = None, name: str = "plant",
-              tls: Mapping[str, object] | None = None) -> Proc:
+              tls: Mapping[str, object] | None = None, event_log: Path | None = None) -> Proc:
         """The plant process; ``tls`` (``cert``, ``key``, ``ca``, optional ``allowed_clients``,
         ``allowed_roles`` lists) turns on Modbus/TCP Security (``--tls-*``)."""
         args = [sys.executable, "-m", "plant_sim.process", "--scenario", str(scenario), "--port", str(port),
@@ -170,6 +170,8 @@ class ProcessSet:
             args += ["--opcua", "--opcua-endpoint", opcua_endpoint]
         if time_scale is not None:
             args += ["--time-scale", str(time_scale)]
+        if event_log is not None:
+            args += ["--event-log", str(event_log)]
         p = Proc(args, self.tmp / f"{name}-{len(self.procs)}.err")
         p.modbus_port = p.info["modbus"]["port"]
         p.admin_port = p.info["admin"]["port"]
@@ -227,3 +229,277 @@ def metric(text: str, name: str) -> float:
         if line.startswith(name + " "):
             return float(line.split()[1])
     raise AssertionError(f"metric {name} not found")
+
+
+def dispatch_files(tmp: Path, endpoint: str, extra: str = ""):
+    """A dispatch config for a real service (users vera/otto/erik, a trusted client certificate); the pki."""
+    from test_dispatch_harness import make_pki, write_test_users
+
+    pki = make_pki(tmp / "pki")
+    write_test_users(tmp / "pki" / "users.toml")
+    p = tmp / "pki"
+    path = tmp / "dispatch.toml"
+    path.write_text(
+        f'endpoint = "{endpoint}"\n[security]\n'
+        f'certificate = "{p / "server_cert.der"}"\nprivate_key = "{p / "server_key.pem"}"\n'
+        f'trusted_dir = "{p / "trusted"}"\ncrl_dir = "{p / "crl"}"\nrejected_dir = "{p / "rejected"}"\n'
+        f'users_file = "{p / "users.toml"}"\n[history]\ndatabase = "{tmp / "dispatch_history.sqlite"}"\n{extra}')
+    return path, pki
+
+
+def rss_bytes(pid: int) -> int:
+    """Resident memory of a process (VmRSS). [bytes]"""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def plant_events(path: Path, kind: str | None = None) -> list[dict]:
+    if not path.exists():
+        return []
+    out = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    return [e for e in out if kind is None or e.get("kind") == kind]
+
+
+# ---------------------------------------------------------------- the attack on the dispatch process
+# ``python tests/test_service_support.py attack SPEC`` runs every attack of issue 13 at once against a
+# dispatch server, from many addresses of 127.0.0.0/8 (this machine only), bounded in count and time,
+# and prints one JSON report. Run in its own process, at a lower priority (its CPU stands for the
+# attackers' own machines), by tests/test_service_isolation.py and bench/bench_dispatch.py.
+
+ATTACK = Path(__file__).resolve()
+
+
+def attack_spec(url: str, pki, *, junk_connections: int = 4, junk_mib: int = 100, logins: int = 300,
+                login_s: float = 20.0, subscribers: int = 30, aborted: int = 200, idle: int = 50,
+                viewer: tuple[str, str] = ("vera", "viewer-password-1")) -> dict:
+    return {"url": url, "cert": str(pki.client_cert), "key": str(pki.client_key),
+            "server_cert": str(pki.server_cert), "junk_connections": junk_connections, "junk_mib": junk_mib,
+            "logins": logins, "login_s": login_s, "subscribers": subscribers, "aborted": aborted, "idle": idle,
+            "viewer": list(viewer)}
+
+
+def start_attack(spec: dict, stderr_path: Path, nice: int = 10) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ATTACK), "attack", json.dumps(spec)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=open(stderr_path, "wb"),
+                            preexec_fn=lambda: os.nice(nice), env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def attack_report(proc: subprocess.Popen, timeout_s: float) -> dict:
+    out, _ = proc.communicate(timeout=timeout_s)
+    lines = [ln for ln in out.decode(errors="replace").splitlines() if ln.startswith("{")]
+    assert lines, "the attack printed no report"
+    return json.loads(lines[-1])
+
+
+def _attack_main(spec: dict) -> dict:
+    import asyncio
+    import contextlib
+    from urllib.parse import urlparse
+
+    from asyncua import Client, ua
+    from asyncua.client.ua_client import UaClientState
+    from asyncua.crypto import security_policies
+
+    u = urlparse(spec["url"])
+    host, port = u.hostname, u.port
+    report: dict = {"junk_bytes": 0, "junk_connections": 0, "login_attempts": 0, "logins_refused": 0,
+                    "logins_accepted": 0, "subscribed": 0, "notifications": 0, "aborted": 0, "idle_opened": 0,
+                    "idle_closed_by_server": 0, "errors": {}}
+    stop = threading.Event()
+
+    def err(kind: str) -> None:
+        report["errors"][kind] = report["errors"].get(kind, 0) + 1
+
+    def junk(k: int) -> None:
+        block = os.urandom(1 << 20)
+        sent = 0
+        while sent < spec["junk_mib"] << 20 and not stop.is_set():
+            s = socket.socket()
+            try:
+                s.bind((f"127.0.6.{k + 1}", 0))
+                s.settimeout(10)
+                s.connect((host, port))
+                report["junk_connections"] += 1
+                while sent < spec["junk_mib"] << 20:
+                    s.sendall(block)
+                    sent += len(block)
+            except OSError:
+                pass
+            finally:
+                s.close()
+        report["junk_bytes"] += sent
+
+    def idle_sockets() -> None:
+        socks: list[socket.socket] = []
+        while not stop.is_set():
+            while len(socks) < spec["idle"]:
+                s = socket.socket()
+                try:
+                    s.bind((f"127.0.10.{len(socks) % 4 + 1}", 0))
+                    s.settimeout(5)
+                    s.connect((host, port))
+                    s.setblocking(False)
+                    socks.append(s)
+                    report["idle_opened"] += 1
+                except OSError:
+                    s.close()
+                    break
+            for s in list(socks):
+                try:
+                    if s.recv(1) == b"":
+                        raise ConnectionResetError
+                except BlockingIOError:
+                    continue
+                except OSError:
+                    report["idle_closed_by_server"] += 1
+                    socks.remove(s)
+                    s.close()
+            time.sleep(0.05)
+        for s in socks:
+            s.close()
+
+    def client(source: str, timeout: float = 20.0) -> Client:
+        c = Client(spec["url"], timeout=timeout)
+        c.application_uri = "urn:oilpipe:test:client"
+        uac = c.uaclient
+
+        async def connect_socket(h: str, p: int) -> None:
+            uac._set_state(UaClientState.CONNECTING)
+            try:
+                await asyncio.wait_for(asyncio.get_running_loop().create_connection(
+                    uac._make_protocol, h, p, local_addr=(source, 0)), uac._timeout)
+            except BaseException:
+                uac._set_state(UaClientState.DISCONNECTED)
+                raise
+            uac._set_state(UaClientState.SOCKET_OPEN)
+
+        uac.connect_socket = connect_socket
+        return c
+
+    async def secure(c: Client) -> None:
+        await c.set_security(security_policies.SecurityPolicyBasic256Sha256, spec["cert"], spec["key"],
+                             server_certificate=spec["server_cert"], mode=ua.MessageSecurityMode.SignAndEncrypt)
+
+    async def logins() -> None:
+        names = ["erik", "admin", "operator", "root", None]  # None: a made-up name each time
+        gate = asyncio.Semaphore(16)
+        period = spec["login_s"] / max(spec["logins"], 1)
+
+        async def one(i: int) -> None:
+            async with gate:
+                name = names[i % len(names)] or f"ghost{i}"
+                c = client(f"127.0.7.{i % 8 + 1}")
+                await secure(c)
+                c.set_user(name)
+                c.set_password(f"wrong-password-{i}")
+                report["login_attempts"] += 1
+                try:
+                    await c.connect()
+                    report["logins_accepted"] += 1
+                    await c.disconnect()
+                except Exception:
+                    report["logins_refused"] += 1
+                    with contextlib.suppress(Exception):
+                        c.disconnect_socket()
+
+        tasks = []
+        t0 = time.monotonic()
+        for i in range(spec["logins"]):
+            await asyncio.sleep(max(0.0, t0 + i * period - time.monotonic()))
+            tasks.append(asyncio.create_task(one(i)))
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+    class Counter:
+        def datachange_notification(self, node, val, data):
+            report["notifications"] += 1
+
+        def event_notification(self, event):
+            report["notifications"] += 1
+
+    async def subscribers(held: list) -> None:
+        user, pw = spec["viewer"]
+
+        async def one(i: int) -> None:
+            c = client(f"127.0.8.{i % 3 + 1}", timeout=30)
+            await secure(c)
+            c.set_user(user)
+            c.set_password(pw)
+            for _attempt in range(20):
+                try:
+                    await c.connect()
+                    break
+                except Exception:
+                    err("subscriber_connect")
+                    await asyncio.sleep(0.5)
+            else:
+                return
+            ns = await c.get_namespace_index("urn:oilpipe:controller")
+            sub = await c.create_subscription(1000, Counter())
+            nodes = [c.get_node(ua.NodeId(f"Pipeline.{p}", ns)) for p in (
+                "Flow", "CycleCount", "ControllerTime", "LastCycleMs", "FlowSetpoint", "ControlState",
+                "Stations.NPS1.SpeedCommand", "Stations.NPS2.SpeedCommand", "Stations.NPS1.DischargePressure",
+                "Stations.NPS2.DischargePressure", "Stations.NPS1.SuctionPressure", "Stations.NPS2.SuctionPressure")]
+            await sub.subscribe_data_change(nodes)
+            await sub.subscribe_events(c.nodes.server)
+            report["subscribed"] += 1
+            held.append(c)
+
+        await asyncio.gather(*(one(i) for i in range(spec["subscribers"])), return_exceptions=True)
+
+    async def aborted() -> None:
+        user, pw = spec["viewer"]
+        gate = asyncio.Semaphore(8)
+
+        async def one(i: int) -> None:
+            async with gate:
+                c = client(f"127.0.9.{i % 10 + 1}")
+                await secure(c)
+                try:
+                    await c.connect_socket()
+                    await c.send_hello()
+                    await c.open_secure_channel()
+                    await c.create_session()
+                    await c.activate_session(username=user, password=pw)
+                    if i % 4 == 0:  # a quarter leave a subscription behind
+                        await c.uaclient.create_subscription(ua.CreateSubscriptionParameters(
+                            RequestedPublishingInterval=1000, RequestedLifetimeCount=10000,
+                            RequestedMaxKeepAliveCount=100, PublishingEnabled=True), lambda *a: None)
+                except Exception:
+                    err("aborted_setup")
+                finally:
+                    proto = getattr(c.uaclient, "protocol", None)
+                    if proto is not None and proto.transport is not None:
+                        proto.transport.abort()  # gone without CloseSession or CloseSecureChannel
+                    report["aborted"] += 1
+
+        await asyncio.gather(*(one(i) for i in range(spec["aborted"])), return_exceptions=True)
+
+    async def main() -> None:
+        threads = [threading.Thread(target=junk, args=(k,), daemon=True) for k in range(spec["junk_connections"])]
+        threads.append(threading.Thread(target=idle_sockets, daemon=True))
+        for t in threads:
+            t.start()
+        held: list = []
+        await asyncio.gather(logins(), subscribers(held), aborted(), return_exceptions=True)
+        for t in threads[:-1]:
+            await asyncio.get_running_loop().run_in_executor(None, t.join, 120)
+        stop.set()
+        threads[-1].join(10)
+        for c in held:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(c.disconnect(), 5)
+
+    logging.getLogger("asyncua").setLevel(logging.CRITICAL)
+    t0 = time.monotonic()
+    asyncio.run(main())
+    report["wall_s"] = round(time.monotonic() - t0, 1)
+    return report
+
+
+if __name__ == "__main__" and len(sys.argv) == 3 and sys.argv[1] == "attack":
+    import logging
+
+    sys.path.insert(0, str(ROOT))
+    print(json.dumps(_attack_main(json.loads(sys.argv[2]))), flush=True)

@@ -41,7 +41,12 @@ from controller.mpc.design_model import (
     linearise_study,
     viscosity_from_balance,
 )
-from controller.mpc.kalman import InnovationMonitor, KalmanFilter, offset_free_detectable
+from controller.mpc.kalman import (
+    InnovationMonitor,
+    KalmanFilter,
+    NoiseEstimator,
+    offset_free_detectable,
+)
 from controller.mpc.ladder import FallbackLadder
 from controller.mpc.mpc import MpcSolution, TwoStationMpc
 from controller.mpc.qp import RiseLinearisation
@@ -118,6 +123,11 @@ class AdaptiveMpc:
                                      self._speed_max, self.limits.rate_per_cycle)
         ks = settings.kalman
         self.monitor = InnovationMonitor(ks.nis_window, ks.nis_window_probability)
+        self.noise = NoiseEstimator([ks.measurement_noise], ks.noise_window_cycles, ks.noise_warmup_cycles,
+                                    ks.noise_dead_band, ks.noise_sigma_ratio_min, ks.noise_sigma_ratio_max)
+        self._since_jump = 10**9
+        self._init_flow: float | None = None
+        self._updates = 0
         self.kf: KalmanFilter | None = None
         self.model: DesignModel | None = None
         self.rls: RecursiveLeastSquares | None = None
@@ -171,6 +181,24 @@ class AdaptiveMpc:
         obs = self._observe(pv, setpoint_m3_s, applied, operating=False)
         self._estimator_fault()
         self.last_diagnostics = self._diagnostics(obs, None, None, 0)
+
+    @property
+    def settling(self) -> bool:
+        """The filter started from the meter has not averaged ``settle_updates`` samples yet: one noisy sample
+        must not move the pumps (a take-over at 0.012 m3/s of meter noise moved the flow by 14 l/s)."""
+        return self.kf is None or self._updates < self.settings.kalman.settle_updates
+
+    def restart(self, flow_m3_s: float | None = None) -> None:
+        """Start the filter and the design model afresh at the next cycle (the line-up changed under it), from
+        ``flow_m3_s`` (default: its own filtered estimate) rather than one sample of the meter; what was learned of
+        the oil (the viscosity estimate) and of the meter (its noise) is kept."""
+        if flow_m3_s is None and self.kf is not None and self.model is not None:
+            flow_m3_s = self._flow_estimate()  # its own filtered flow: the frame was wrong, the flow was not
+        self.kf = None
+        self.model = None
+        self.monitor.reset()
+        self._fault_cycles = 0
+        self._init_flow = flow_m3_s if flow_m3_s is not None and math.isfinite(flow_m3_s) else None
 
     # ------------------------------------------------------------------ observe
     # ------------------------------------------------------------------ warm restart
@@ -265,10 +293,13 @@ class AdaptiveMpc:
     def _new_filter(self, model: DesignModel, dq: float) -> None:
         ks = self.settings.kalman
         A = np.array([[model.a, 1.0], [0.0, 1.0]])
+        self._updates = 0
         self.kf = KalmanFilter(A, self._kf_input_matrix(model), [[1.0, 0.0]],
                                np.diag([ks.process_noise_flow, ks.process_noise_disturbance]),
-                               [[ks.measurement_noise]], [dq, 0.0],
-                               np.diag([ks.initial_flow_variance, ks.initial_disturbance_variance]))
+                               np.diag(self.noise.R), [dq, 0.0],
+                               # The first state comes from one sample of the meter: no surer than its noise.
+                               np.diag([max(ks.initial_flow_variance, float(self.noise.R[0])),
+                                        ks.initial_disturbance_variance]))
         self.monitor.reset()
 
     @staticmethod
@@ -342,6 +373,8 @@ class AdaptiveMpc:
         # Start (or after a long gap): a local model at the measured point, filter from the meter.
         if self.kf is None:
             q0 = y if flow_ok else 0.0
+            if self._init_flow is not None:
+                q0, self._init_flow = float(self._init_flow), None
             self.model = self._linearise(max(q0, 1e-3), speeds, self._nu_hat, steady=False)
             self._new_filter(self.model, q0 - self.model.flow_m3_s)
             self._t_last, self._speeds_last = pv.t_s, speeds
@@ -398,9 +431,16 @@ class AdaptiveMpc:
         if flow_ok and cycles > 0:
             upd = self.kf.update([y - m.flow_m3_s], gate=ks.outlier_gate)
             nis, kf_updated, outlier = upd.nis, upd.applied, not upd.applied
-            self.monitor.push(upd.nis)
+            self._updates += int(upd.applied)
+            # The fault test judges the innovation against the noise the meter really has (the estimate, the
+            # datasheet's at least: a quieter meter does not make the test touchier than it was tuned); the
+            # filter itself keeps the estimate's dead band, so its gain does not follow every wobble.
+            r_test = float(self.noise.test_variance()[0])
+            s_est = float(upd.innovation_cov[0, 0]) - float(self.kf.R[0, 0]) + r_test
+            self.monitor.push(float(upd.innovation[0]) ** 2 / s_est if s_est > 0.0 else upd.nis)
             if upd.applied:
                 self._jump_test(float(upd.innovation[0]) / math.sqrt(float(upd.innovation_cov[0, 0])))
+                self._learn_noise(upd)
         # RLS on a, at an operating point, one cycle after the last one in the same frame.
         rls_reason = "not_operating_point"
         if m.is_operating_point and self.rls is not None:
@@ -448,6 +488,26 @@ class AdaptiveMpc:
         self._t_last, self._speeds_last = pv.t_s, speeds
         return _Observation(speeds, kf_updated, nis, outlier, rls_reason, relin)
 
+    def _learn_noise(self, upd) -> None:
+        """Covariance matching of the meter noise, while nothing else explains the innovations.
+
+        Not fed for a while after a jump alarm (the innovations then carry the
+        step), nor off the operating point (start-up, where the local model
+        is rough). A fault of the NIS window test does not stop it: a noisier
+        meter than the datasheet's is exactly what raises that test, and the
+        estimate (a variance about the running mean) does not take a bias for
+        noise.
+        """
+        ks = self.settings.kalman
+        self._since_jump += 1
+        if not ks.noise_adaptation or self._since_jump < ks.nis_window:
+            return
+        if not self.model.is_operating_point:
+            return
+        prior = float(upd.innovation_cov[0, 0]) - float(self.kf.R[0, 0])
+        self.noise.update(upd.innovation, [prior])
+        self.kf.R = np.diag(self.noise.R)
+
     def _jump_test(self, z: float) -> None:
         """Two-sided CUSUM on the normalised innovation; an alarm re-opens the disturbance covariance.
 
@@ -467,6 +527,7 @@ class AdaptiveMpc:
             self.kf.P[1, 1] = max(self.kf.P[1, 1], ks.jump_disturbance_variance)
             self._jumps += 1
             self._settled = 0
+            self._since_jump = 0
 
     def _update_bias(self, pv: ProcessValues, speeds) -> None:
         """Measured minus modelled pressure, filtered: corrects the rows that have a transmitter."""
@@ -496,8 +557,12 @@ class AdaptiveMpc:
 
     def _estimator_fault(self) -> bool:
         """Windowed NIS test, and a viscosity estimate outside the plausible range; re-initialise if it lasts."""
-        f = self.settings.kalman.viscosity_plausible_factor
+        ks = self.settings.kalman
+        f = ks.viscosity_plausible_factor
         implausible = not (self._nu_nominal / f <= self._nu_hat <= self._nu_nominal * f)
+        # The NIS window judges against the learned meter noise (the datasheet's until it is learned, two
+        # minutes at the operating point: a noisier meter may then cost one fallback, after which the
+        # test knows it).
         fault = self.monitor.fault or implausible
         self._fault_cycles = self._fault_cycles + 1 if fault else 0
         if self._fault_cycles >= self.settings.kalman.fault_reinit_cycles and self.model is not None:

@@ -26,6 +26,7 @@ __all__ = [
     "KalmanFilter",
     "chi2_quantile",
     "InnovationMonitor",
+    "NoiseEstimator",
     "offset_free_detectable",
 ]
 
@@ -205,6 +206,119 @@ class InnovationMonitor:
         # A half-filled window is judged too (scaled bound would be looser; the full-window bound is kept,
         # which is stricter): a break right after a reset must not hide for a whole window.
         return len(self._values) >= max(5, self.window // 3) and self.mean > self.bound
+
+
+class NoiseEstimator:
+    """The measurement noise of each channel, from the filter's own innovations (covariance matching).
+
+    For a consistent filter E[e e^T] = C P- C^T + R (Mehra 1970): each
+    channel keeps an exponentially weighted mean and variance of its
+    innovation e_j, and var(e_j) - (C P- C^T)_jj estimates R_jj. The variance
+    is taken about the running mean, so a bias of the sensor (a mean, which
+    the NIS test and the CUSUM are there to see) does not pass for noise; the
+    caller stops feeding it while a fault or a jump is being handled.
+
+    Bounded: the nominal (datasheet) variance is kept while the estimate lies
+    within nominal / b .. nominal * b (``dead_band``); beyond that the ratio
+    to the nominal less (b - 1) is used (above; the reciprocal rule below), so
+    the value moves continuously from the band's edge and tends to the
+    estimate, and it stays within ``sigma_ratio_min`` .. ``sigma_ratio_max``
+    times the nominal sigma. Before ``early`` samples the filter takes the
+    highest variance (the noise is not known yet: the meter is trusted
+    least, so its first samples do not drive the pumps), from then on the
+    estimate (a rough value at first, but a meter 2.4 times noisier than its
+    datasheet would pass 2.4 times too much of its noise to the pumps
+    meanwhile); the fault test (:meth:`test_variance`) judges against an
+    upper confidence bound until ``warmup`` samples.
+
+    Parameters
+    ----------
+    nominal : array_like
+        Nominal variance of each channel. [unit^2]
+    window : int
+        Time constant of the exponential averages. [samples]
+    """
+
+    def __init__(self, nominal: ArrayLike, window: int, warmup: int = 60, dead_band: float = 1.5,
+                 sigma_ratio_min: float = 0.33, sigma_ratio_max: float = 3.0, early: int = 10):
+        self.nominal = np.atleast_1d(np.asarray(nominal, dtype=float)).copy()
+        self.window = int(window)
+        self.warmup = int(warmup)
+        self.early = min(int(early), self.warmup)
+        self.dead_band = float(dead_band)
+        self._lo, self._hi = sigma_ratio_min**2, sigma_ratio_max**2
+        m = self.nominal.size
+        self._n = np.zeros(m, dtype=int)
+        self._mean = np.zeros(m)
+        self._var = self.nominal.copy()
+        self._prior = np.zeros(m)
+        self.estimate = self.nominal.copy()
+        """The raw variance estimate of each channel (nominal for the first ``early`` samples). [unit^2]"""
+
+    def update(self, innovation: ArrayLike, prior_var: ArrayLike, channels: ArrayLike | None = None) -> None:
+        """Feed one innovation per channel (``channels``: which entries of the filter's outputs they are)."""
+        e = np.atleast_1d(np.asarray(innovation, dtype=float))
+        hp = np.atleast_1d(np.asarray(prior_var, dtype=float))
+        idx = np.arange(self.nominal.size) if channels is None else np.flatnonzero(np.asarray(channels))
+        for j, ej, hj in zip(idx, e, hp, strict=True):
+            if not (math.isfinite(ej) and math.isfinite(hj)):
+                continue
+            self._n[j] += 1
+            alpha = max(1.0 / self._n[j], 1.0 / self.window)
+            d = ej - self._mean[j]
+            self._mean[j] += alpha * d
+            self._var[j] = (1.0 - alpha) * (self._var[j] + alpha * d * d)
+            self._prior[j] = hj
+            if self._n[j] >= self.early:
+                self.estimate[j] = max(self._var[j] - hj, self.nominal[j] * self._lo)
+
+    @property
+    def learned(self) -> NDArray[np.bool_]:
+        """Whether each channel has had its warm-up samples (its estimate replaced the nominal)."""
+        return self._n >= self.warmup
+
+    @property
+    def R(self) -> Array:
+        """The variance of each channel for the filter. [unit^2]"""
+        ratio = self.estimate / self.nominal
+        b = self.dead_band
+        above = ratio - (b - 1.0)
+        below = 1.0 / np.maximum(1.0 / np.maximum(ratio, 1e-300) - (b - 1.0), 1e-300)
+        used = np.where(ratio > b, above, np.where(ratio < 1.0 / b, below, 1.0))
+        used = np.where(self._n >= self.early, used, self._hi)
+        return self.nominal * np.clip(used, self._lo, self._hi)
+
+    def test_variance(self, confidence: float = 0.95) -> Array:
+        """The variance a fault test should judge each channel's innovations against. [unit^2]
+
+        Never below the nominal (a quieter meter does not make the test
+        touchier than it was tuned) and never above ``sigma_ratio_max`` times
+        the nominal sigma, squared (a meter noisier than that is a fault in
+        itself). Once warmed up: the estimate. Before: the upper
+        ``confidence`` bound of the variance from the samples so far (their
+        spread about their own mean, so a bias still shows as a fault), so
+        that a meter noisier than its datasheet does not raise a false alarm
+        in the minutes the estimate needs; with fewer than 6 samples (where
+        the bound is not worth its name) the upper limit.
+        """
+        out = np.empty_like(self.nominal)
+        for j, n in enumerate(self._n):
+            if n >= self.warmup:
+                v = float(self.estimate[j])
+            elif n >= 6:
+                # n * var is the sum of squares about the mean: chi-square with n - 1 dof times sigma^2.
+                v = n * float(self._var[j]) / chi2_quantile(1.0 - confidence, n - 1) - float(self._prior[j])
+            else:
+                v = math.inf
+            out[j] = min(max(v, self.nominal[j]), self.nominal[j] * self._hi)
+        return out
+
+    def reset(self) -> None:
+        self._n[:] = 0
+        self._mean[:] = 0.0
+        self._var = self.nominal.copy()
+        self._prior[:] = 0.0
+        self.estimate = self.nominal.copy()
 
 
 def offset_free_detectable(A: ArrayLike, C: ArrayLike, n_disturbance: int, tol: float = 1e-9) -> bool:

@@ -64,9 +64,30 @@ class KalmanSettings(Frozen):
     fault_reinit_cycles: int = Field(
         30, ge=1, le=100000, description="a fault this long re-initialises the filter from the meter [cycles]"
     )
+    settle_updates: int = Field(
+        10, ge=0, le=10000,
+        description="a filter started from the meter (take-over, re-initialisation) averages this many samples "
+                    "before the MPC moves the pumps; it holds the applied speeds meanwhile [updates]",
+    )
     viscosity_plausible_factor: float = Field(
         4.0, gt=1.0, le=100.0, description="estimated viscosity outside nominal / f .. nominal * f = fault [-]"
     )
+    noise_adaptation: bool = Field(
+        True, description="estimate the measurement noise online from the innovations (covariance matching)"
+    )
+    noise_window_cycles: int = Field(
+        300, ge=10, le=10_000_000, description="time constant of the noise estimate [cycles]"
+    )
+    noise_warmup_cycles: int = Field(
+        60, ge=1, le=10_000_000, description="samples before the estimate replaces the nominal noise [cycles]"
+    )
+    noise_dead_band: float = Field(
+        1.5, ge=1.0, le=100.0,
+        description="the nominal variance is kept while the estimate is within nominal / b .. nominal * b; "
+                    "beyond it the estimate, divided (or multiplied) by b, is used [-]",
+    )
+    noise_sigma_ratio_min: float = Field(0.33, gt=0.0, le=1.0, description="lowest sigma / nominal sigma [-]")
+    noise_sigma_ratio_max: float = Field(3.0, ge=1.0, le=100.0, description="highest sigma / nominal sigma [-]")
 
 
 class RlsSettings(Frozen):

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from typing import Any
 
 from controller.base import ControlOutput, ProcessValues
+from controller.mpc.ladder import LadderStep
 from controller.mpc.target import SteadyTarget, steady_target
 from controller.safety import clamp_speeds
 
@@ -52,6 +53,10 @@ def command_step(
     sol = target = None
     if not all(pv.running):
         lad = ctl.ladder.handover(applied)
+    elif getattr(ctl, "settling", False) and not fault:
+        # A filter just started from the meter: hold what is applied (rung 0, no plan) until it has averaged.
+        ctl.ladder.reset()
+        lad = LadderStep(0, tuple(float(v) for v in applied))
     elif fault:
         lad = ctl.ladder.failure(applied, estimator_fault=True)
     else:

@@ -181,16 +181,48 @@ class TelemetryConfig(Frozen):
     live_after_cycles: float = Field(
         5.0, gt=1.0, le=1000.0, description="/healthz fails when no cycle ended for this many periods"
     )
+    max_connections: int = Field(32, ge=1, le=10000, description="HTTP connections at once; one more gets 503")
+    max_request_bytes: int = Field(
+        8192, ge=512, le=1 << 20, description="request line and headers together; more gets 431 [bytes]"
+    )
+    request_timeout_s: float = Field(5.0, gt=0.0, le=300.0, description="the whole request must arrive within [s]")
 
 
 class DispatchConfig(Frozen):
-    """The operators' OPC UA server (``controller.service.dispatch``), run inside this service."""
+    """The operators' OPC UA server (``controller.service.dispatch``) and the telemetry HTTP server.
+
+    Both run in the dispatch process, which the service starts, watches and
+    restarts; the cycle runs in the service's own process and never waits for it.
+    """
 
     enabled: bool = False
     config: Path | None = Field(None, description="the dispatch server's TOML; None: config/dispatch.toml")
     endpoint: str | None = Field(
         None, pattern=r"^opc\.tcp://", description="override of the dispatch config's endpoint"
     )
+    start_timeout_s: float = Field(
+        30.0, gt=0.0, le=600.0, description="longest wait at start for the dispatch process's telemetry port [s]"
+    )
+    hang_timeout_s: float = Field(
+        10.0, gt=1.0, le=600.0, description="a dispatch process silent this long is killed and restarted [s]"
+    )
+    build_timeout_s: float = Field(
+        120.0, gt=1.0, le=3600.0,
+        description="before its OPC UA server is up (the address space is being built), a dispatch process "
+                    "silent this long is killed and restarted [s]",
+    )
+    restart_min_s: float = Field(0.5, gt=0.0, le=60.0, description="first restart delay; doubles each time [s]")
+    restart_max_s: float = Field(30.0, gt=0.0, le=3600.0, description="cap of the restart delay [s]")
+    stable_after_s: float = Field(
+        60.0, gt=0.0, le=86400.0, description="a dispatch process up this long resets the restart delay [s]"
+    )
+    nice: int = Field(5, ge=0, le=19, description="the dispatch process's CPU priority below the cycle's (nice)")
+
+    @model_validator(mode="after")
+    def _restart(self) -> DispatchConfig:
+        if self.restart_min_s > self.restart_max_s:
+            raise ValueError(f"restart_min_s ({self.restart_min_s}) must not exceed restart_max_s ({self.restart_max_s})")
+        return self
 
 
 class ServiceConfig(Frozen):

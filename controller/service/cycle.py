@@ -12,14 +12,15 @@ them as overruns instead of bursting to catch up).
    operator events (lockstep HIL);
 3. **compute**: :meth:`controller.core.ControlCore.step` (validation,
    KF -> RLS -> MPC or PID, the mode machine, the clamp) on a one-thread
-   executor, so the event loop (and the dispatch OPC UA server on it) stays
-   responsive; it has a hard time limit, past which the cycle is unhealthy;
+   executor, so the event loop (the channel to the dispatch process on it)
+   stays responsive; it has a hard time limit, past which the cycle is unhealthy;
 4. **write** speed setpoints, mode requests, run coils (on change) and the
    heartbeat, only when the cycle is healthy (link up, compute done and
    finite); in lockstep the same write carries the step request, and the
    plant answers once it has stepped;
-5. **publish** to the handle's listeners, the dispatch server and the
-   metrics;
+5. **publish** to the handle's listeners and the dispatch hook (the
+   dispatch alarms); the snapshot for the dispatch process goes out at the
+   very end of the cycle, with its metrics, without waiting;
 6. **record** the cycle in the historian (committed before the next cycle)
    and, every few cycles, the warm-restart state.
 
@@ -51,7 +52,7 @@ from controller.service.historian import CycleRow, Event, Historian
 from controller.service.persist import capture_state, save_state
 from controller.service.tagio import TagInterface
 from controller.service.telemetry import ServiceMetrics
-from oilpipe.scenarios import CommandEvent, ManualSpeedEvent, ModeEvent, Scenario
+from oilpipe.scenarios import CommandEvent, LineupEvent, ManualSpeedEvent, ModeEvent, Scenario
 from oilpipe.signals import station_tag
 from oilpipe.tagcodec import next_counter
 
@@ -175,7 +176,8 @@ class OperatorScript:
     def __init__(self, scenario: Scenario, from_t_s: float, stations: list[str]):
         self.scenario = scenario
         self.stations = [s.lower() for s in stations]
-        events: list = [e for e in scenario.events if isinstance(e, ModeEvent | ManualSpeedEvent | CommandEvent)]
+        events: list = [e for e in scenario.events
+                        if isinstance(e, ModeEvent | ManualSpeedEvent | CommandEvent | LineupEvent)]
         if scenario.start_from_rest:
             events.append(CommandEvent(t_s=0.0, command="start"))
         self.events = sorted((e for e in events if e.t_s >= from_t_s - 1e-9), key=lambda e: e.t_s)
@@ -207,6 +209,8 @@ class OperatorScript:
                 elif isinstance(ev, CommandEvent):
                     core.command(ev.command, t_core, user="scenario")
                     what = ev.command
+                elif isinstance(ev, LineupEvent):
+                    what = f"line-up {core.apply_lineup(t_core, user='scenario', lineup=ev.stations or None)}"
                 else:
                     core.set_manual_speed(self.stations.index(ev.station.lower()), ev.speed)
                     what = f"manual_speed {ev.station} = {ev.speed}"
@@ -264,6 +268,8 @@ class ControlCycle:
         self._alarms: dict[str, str] = {}
         self._t_offset = 0.0
         self._t_last: float | None = None
+        self._t_last_mono = time.monotonic()
+        self._last_view: PlantView | None = None
         self._last_record_ms = math.nan
         self._pending_events: list[Event] = []
         self._resync = True
@@ -316,7 +322,17 @@ class ControlCycle:
         else:
             t = scheduled_s * self.cfg.cycle.time_scale
         self._t_last = t
+        self._t_last_mono = time.monotonic()
         return t
+
+    def model_time(self) -> float:
+        """The controller's clock between cycles: the last cycle's time, plus the wall time since then
+        times the time scale in real time (in lockstep the model time moves only with the steps). [s]"""
+        if self._t_last is None:
+            return 0.0
+        if self.cfg.cycle.lockstep:
+            return self._t_last
+        return self._t_last + (time.monotonic() - self._t_last_mono) * self.cfg.cycle.time_scale
 
     def resync_from_plant(self, view: PlantView, t_s: float, events: list[Event]) -> None:
         """Make the core continue from what the plant does now (after a link loss, in local mode)."""
@@ -367,6 +383,8 @@ class ControlCycle:
 
     async def run_once(self, scheduled_s: float, start_lag_s: float = 0.0, overrun: bool = False) -> CycleOutcome:
         cfg = self.cfg
+        if self.dispatch is not None and hasattr(self.dispatch, "new_window"):
+            self.dispatch.new_window()  # the channel's per-cycle budget: what the dispatch process may cost
         events, self._pending_events = self._pending_events, []
         stages: dict[str, float] = {}
         c0 = time.perf_counter()
@@ -379,6 +397,8 @@ class ControlCycle:
         link_up = await self.tagio.refresh()
         stages["read"] = time.perf_counter() - c0
         view = PlantView.from_tags(self.tagio, self.stations) if link_up else None
+        if view is not None:
+            self._last_view = view
         t_s = self.core_time(view.plant_time_s if view else None, scheduled_s)
         if link_up != self._link_was_up:
             if not link_up and self._link_was_up is not None:
@@ -460,7 +480,7 @@ class ControlCycle:
         if result is not None:
             self.handle.publish(result, overrun)
         if self.dispatch is not None:
-            await self._publish_dispatch(result, link_up)
+            self._publish_dispatch(result, link_up, events)
         stages["publish"] = time.perf_counter() - c3
 
         # 6. record
@@ -488,18 +508,32 @@ class ControlCycle:
         m.stage_seconds = dict(stages)
         m.observe(total, stages["compute"], start_lag_s)
         m.last_cycle_end = time.monotonic()
+        self._send_snapshot(result)
         return CycleOutcome(self.cycle, t_s, healthy, link_up, wrote, result, stages, start_lag_s, overrun)
 
-    async def _publish_dispatch(self, result: CycleResult | None, link_up: bool) -> None:
-        """The operators' server gets every cycle (the last result when this one has none)."""
+    def _publish_dispatch(self, result: CycleResult | None, link_up: bool, events: list[Event]) -> None:
+        """The dispatch alarms are judged on every cycle (the last result when this one has none); their
+        changes are this cycle's events. Nothing here waits for the dispatch process."""
         try:
             if hasattr(self.dispatch, "set_plant_link"):
                 self.dispatch.set_plant_link(link_up)
-            latest = result if result is not None else self.handle.latest
-            if latest is not None:
-                await asyncio.wait_for(self.dispatch.publish(latest), timeout=self.cfg.cycle.publish_budget_s * 5)
-        except Exception:  # the operators' server must never stop the control cycle
+            self.dispatch.publish(result, events)
+        except Exception:  # the operators' side must never stop the control cycle
             log.exception("dispatch publish failed")
+
+    def _send_snapshot(self, result: CycleResult | None) -> None:
+        """The cycle's snapshot (values, alarms, metrics) to the dispatch process, last: it never waits."""
+        if self.dispatch is None or not hasattr(self.dispatch, "end_of_cycle"):
+            return
+        v = self._last_view
+        states = {} if v is None else {name: {"running": v.running[k], "local_mode": v.local[k],
+                                              "tripped": v.tripped[k], "cutback_active": v.cutback[k],
+                                              "stopped_locally": v.stopped_locally[k]}
+                                       for k, name in enumerate(self.stations)}
+        try:
+            self.dispatch.end_of_cycle(self.cycle, result, states, sorted(self._alarms))
+        except Exception:  # the operators' side must never stop the control cycle
+            log.exception("dispatch snapshot failed")
 
     async def _record(self, t_s, view, result, healthy, link_up, wrote, wrote_coils, overrun, start_lag_s, stages,
                       events, busy) -> None:

@@ -1,26 +1,30 @@
 """The dispatch OPC UA server: the controller service's face to the dispatch centre.
 
-``DispatchServer(handle, plant, config)`` runs inside ``oilpipe controller``
-on the service's event loop. The service calls::
+``DispatchServer(request, plant, config, static)`` runs in the dispatch
+process (``controller.service.dispatch_process``), never in the cycle's::
 
-    server = DispatchServer(handle, plant, load_dispatch_config())
-    await server.start()                 # after the handle exists, before the first cycle
-    ...                                  # every cycle, after handle.publish(result, overrun):
-    await server.publish(result)
-    server.set_plant_link(ok)            # optional: when the service knows the link state
-    server.set_historian_fault(message)  # optional: what the service cannot write ("" when all is written)
-    await server.stop()                  # on shutdown
+    server = DispatchServer(request, plant, config, static)  # request: async (command) -> answer
+    await server.start()                 # returns the endpoint URL
+    await server.publish(snapshot)       # every snapshot from the cycle process
+    await server.mark_stale()            # the cycle process is silent: every measurement Uncertain
+    await server.stop()
 
-``start`` builds the address space (``controller.service.dispatch_space``),
-closes asyncua's open defaults (``controller.service.dispatch_access``),
-creates the server certificate when missing
-(``controller.service.dispatch_security``), historizes the key variables
-(``controller.service.dispatch_history``) and listens. ``publish`` writes
-each cycle's values (asyncua value callbacks would not notify subscribers),
-evaluates the alarms and fires their events; it does not block on clients.
-Operator writes and method calls reach the handle through
-``controller.service.dispatch_commands``; the handle applies them at the
-start of the next cycle. See ``docs/dispatch-opcua.md``.
+``static`` is what the address space is built from (ranges, cycle time,
+operating controller, PID tuning: ``OperatorDesk.static``); a snapshot is
+``OperatorDesk.snapshot`` (values, operator state, alarm states).
+
+``start`` builds the address space (``controller.service.dispatch_space``)
+and the alarm conditions (``controller.service.dispatch_events``), closes
+asyncua's open defaults (``controller.service.dispatch_access``), bounds
+what clients may cost (``controller.service.dispatch_limits``), creates
+the server certificate when missing (``controller.service.dispatch_security``),
+fills in BuildInfo (the ``oilpipe`` package's name and version),
+ServerProfileArray and HistoryServerCapabilities, historizes the key
+variables (``controller.service.dispatch_history``) and listens.
+``publish`` writes each snapshot's values (asyncua value callbacks would not
+notify subscribers) and shows the alarms; it does not block on clients.
+Operator writes and method calls go to the cycle process as commands
+(``controller.service.dispatch_commands``). See ``docs/dispatch-opcua.md``.
 """
 
 from __future__ import annotations
@@ -30,38 +34,45 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
-from asyncua import Server, ua
+from asyncua import ua
 
-from controller.core import CycleResult
 from controller.modes import Mode
 from controller.service.dispatch_access import (
     DispatchInternalServer,
     DispatchUserManager,
     RolePermissions,
 )
-from controller.service.dispatch_alarms import AlarmBook, AlarmEvaluator
+from controller.service.dispatch_alarms import alarm_definitions
 from controller.service.dispatch_commands import DispatchCommands
 from controller.service.dispatch_config import NAMESPACE_URI, DispatchConfig
-from controller.service.dispatch_events import AlarmEvents
+from controller.service.dispatch_events import AlarmConditions
 from controller.service.dispatch_history import PrunedHistorySQLite
+from controller.service.dispatch_limits import (
+    HashPool,
+    LimitedServer,
+    LoginGuard,
+    NetLimits,
+    NetStats,
+)
 from controller.service.dispatch_security import ClientTrust, ensure_server_certificate
 from controller.service.dispatch_space import (
     Space,
-    alarm_variables,
     build_space,
     pipeline_methods,
     pipeline_variables,
 )
 from controller.service.dispatch_users import UserStore
-from controller.service.handle import AuditRecord, ControllerHandle
+from controller.service.handle import AuditRecord
+from controller.service.telemetry import package_version
 from oilpipe.config import PlantConfig
 
-__all__ = ["DispatchServer", "SharedValue"]
+__all__ = ["DispatchServer", "SharedValue", "SERVER_PROFILES", "HISTORY_MAX_VALUES", "build_info"]
 
 log = logging.getLogger(__name__)
 
@@ -71,12 +82,28 @@ INITIAL = ua.StatusCode(ua.StatusCodes.UncertainInitialValue)
 STALE = ua.StatusCode(ua.StatusCodes.UncertainLastUsableValue)
 """A bad measurement or a missing estimate: the last value stays, marked Uncertain (a Bad status would null it)."""
 
+HISTORY_MAX_VALUES = 10000
+"""Most values one HistoryRead returns per node (a continuation point gives the rest)."""
+SERVER_PROFILES = (
+    "http://opcfoundation.org/UA-Profile/Server/EmbeddedDataChangeSubscription",
+    "http://opcfoundation.org/UA-Profile/Server/DataAccess",
+    "http://opcfoundation.org/UA-Profile/Server/Methods",
+    "http://opcfoundation.org/UA-Profile/Server/StandardEventSubscription",
+    "http://opcfoundation.org/UA-Profile/Server/AddressSpaceNotifier",
+    "http://opcfoundation.org/UA-Profile/Server/ACAddressSpaceInstance",
+    "http://opcfoundation.org/UA-Profile/Server/ACExclusiveAlarming",
+    "http://opcfoundation.org/UA-Profile/Server/HistoricalRawData",
+)
+"""The facets the server implements (no full server profile is claimed: asyncua has no BrowseNext)."""
+
 _OPERATION = {
-    Mode.STARTING: "sequence",
-    Mode.STOPPING: "sequence",
-    Mode.MANUAL: "manual",
-    Mode.STOPPED: "off",
+    str(Mode.STARTING): "sequence",
+    str(Mode.STOPPING): "sequence",
+    str(Mode.MANUAL): "manual",
+    str(Mode.STOPPED): "off",
 }
+_COUNTS = ("CycleCount", "CycleOverruns")
+"""Counts are known before the first cycle (0): Good from the start."""
 
 
 class SharedValue(ua.DataValue):
@@ -98,41 +125,68 @@ _INITIAL_VALUE = {ua.VariantType.Double: 0.0, ua.VariantType.Boolean: False, ua.
                   ua.VariantType.UInt64: 0}
 
 
+def build_info() -> dict[str, Any]:
+    """BuildInfo from the installed ``oilpipe`` distribution's metadata."""
+    from importlib.metadata import PackageNotFoundError, distribution
+
+    version = package_version()
+    built = datetime.now(UTC)
+    name = "oilpipe"
+    try:
+        dist = distribution("oilpipe")
+        name = dist.metadata["Name"] or name
+        meta = [f for f in (dist.files or []) if f.name in ("METADATA", "PKG-INFO")]
+        if meta:
+            built = datetime.fromtimestamp(Path(str(dist.locate_file(meta[0]))).stat().st_mtime, UTC)
+    except (PackageNotFoundError, OSError, KeyError):
+        pass
+    return {"product_uri": "urn:oilpipe", "manufacturer_name": "oilpipe", "product_name": name,
+            "software_version": version, "build_number": version, "build_date": built}
+
+
 async def _refuse_direct_call(parent: ua.NodeId, *args: Any) -> ua.StatusCode:
     """asyncua's method service never runs our methods: the session does, with the user."""
     return ua.StatusCode(ua.StatusCodes.BadUserAccessDenied)
 
 
+Request = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
+
+
 class DispatchServer:
-    def __init__(self, handle: ControllerHandle, plant: PlantConfig, config: DispatchConfig, audit_size: int = 1000):
-        self.handle = handle
+    def __init__(self, request: Request, plant: PlantConfig, config: DispatchConfig, static: dict[str, Any],
+                 audit_size: int = 1000):
         self.plant = plant
         self.config = config
+        self.static = static
         self.audit: deque[AuditRecord] = deque(maxlen=audit_size)
-        """Every accepted or refused operator request, from the handle and from the dispatch checks."""
+        """The operator requests this server decided itself (role, type, refusals while the controller is out)."""
         self.endpoint_url = config.endpoint
-        self.server: Server | None = None
+        self.server: LimitedServer | None = None
         self.space: Space | None = None
         self.history: PrunedHistorySQLite | None = None
-        self.users = UserStore(config.security.users_file, config.security.max_failed_logins,
-                               config.security.lockout_s)
-        self.trust = ClientTrust(config.security.trusted_dir, config.security.crl_dir, config.security.rejected_dir)
+        sec = config.security
+        self.users = UserStore(sec.users_file, sec.max_failed_logins, sec.lockout_s)
+        self.trust = ClientTrust(sec.trusted_dir, sec.crl_dir, sec.rejected_dir)
+        self.stats = NetStats()
+        self.guard = LoginGuard(sec.max_failed_logins_per_address, sec.address_window_s, sec.address_lockout_s)
+        self.pool = HashPool(sec.hash_workers, sec.max_pending_logins)
+        self.user_manager = DispatchUserManager(self.users, sec.anonymous_viewer, self.guard, self.pool, self.stats)
         self._audit_listeners: list = []
-        self.commands = DispatchCommands(handle, config.commands, self._record_own)
-        self.evaluator = AlarmEvaluator(plant, config.alarms)
-        self.book = AlarmBook(list(self.evaluator.defs))
-        self.events: AlarmEvents | None = None
-        self._link_ok = True
-        self._historian_fault = ""
+        self._request = request
+        stations = [s.name for s in plant.pipeline.stations]
+        self.commands = DispatchCommands(self._send, config.commands, self._record_own, stations)
+        self.defs = {d.name: d for d in alarm_definitions(plant, config.alarms)}
+        self.conditions: AlarmConditions | None = None
         self._last: dict[ua.NodeId, tuple[Any, int]] = {}
-        self._unsubscribe_audit = None
+        self.snapshot: dict[str, Any] | None = None
+        self.stale = False
         self.publish_ms = 0.0
 
-    def _record(self, rec: AuditRecord) -> None:
-        self.audit.append(rec)
+    async def _send(self, doc: dict[str, Any]) -> dict[str, Any]:
+        return await self._request(doc)
 
     def _record_own(self, rec: AuditRecord) -> None:
-        """A request decided here, not by the handle (role, type, state, rate checks, acknowledgements)."""
+        """A request decided here (role, type checks, refusals while the controller cannot answer)."""
         self.audit.append(rec)
         for fn in list(self._audit_listeners):
             try:
@@ -141,31 +195,49 @@ class DispatchServer:
                 log.exception("dispatch audit listener failed")
 
     def add_audit_listener(self, fn) -> Callable[[], None]:
-        """Records of the requests the dispatch server refused or accepted itself (the handle's own
-        records reach the handle's audit listeners); returns the unsubscribe callable."""
+        """Records of the requests the dispatch server refused itself; returns the unsubscribe callable."""
         self._audit_listeners.append(fn)
         return lambda: self._audit_listeners.remove(fn) if fn in self._audit_listeners else None
 
+    @property
+    def net_limits(self) -> NetLimits:
+        lim = self.config.limits
+        return NetLimits(max_connections=lim.max_connections,
+                         max_connections_per_address=lim.max_connections_per_address,
+                         max_message_bytes=lim.max_message_bytes, max_chunk_bytes=lim.max_chunk_bytes,
+                         max_chunk_count=lim.max_chunk_count, hello_timeout_s=lim.hello_timeout_s,
+                         presignin_timeout_s=lim.presignin_timeout_s, max_pending_messages=lim.max_pending_messages,
+                         max_queued_bytes=lim.max_queued_bytes)
+
     # Life cycle ----------------------------------------------------------------
-    async def start(self) -> str:
-        """Build, secure and open the server; returns the endpoint URL (the real port if 0 was asked)."""
+    async def build(self, listen: bool = True) -> None:
+        """The server and its address space; ``listen=False`` builds it without a network (the exporter)."""
         cfg, sec = self.config, self.config.security
         self.users.reload()
         await self.trust.load()
-        iserver = DispatchInternalServer(DispatchUserManager(self.users, sec.anonymous_viewer), self.commands,
-                                         self.trust, sec.allow_none_endpoint)
+        iserver = DispatchInternalServer(self.user_manager, self.commands, self.trust, sec.allow_none_endpoint,
+                                         cfg.limits.max_sessions)
         iserver.bind_condition_methods = True  # ConditionRefresh
-        iserver.max_connections = cfg.limits.max_sessions
         iserver.max_subscriptions = cfg.limits.max_subscriptions
         iserver.max_session_timeout_ms = cfg.limits.max_session_timeout_s * 1e3
-        server = Server(iserver=iserver)
-        if cfg.history.enabled:
-            self.history = PrunedHistorySQLite(cfg.history.database, cfg.history.prune_interval_s)
+        server = LimitedServer(iserver=iserver)
+        server.configure_limits(self.net_limits, self.stats, self.user_manager.verify)
+        if cfg.history.enabled and listen:
+            self.history = PrunedHistorySQLite(cfg.history.database, cfg.history.prune_interval_s,
+                                               HISTORY_MAX_VALUES)
             iserver.history_manager.set_storage(self.history)
         await server.init()
+        self.server = server
+        await self._configure(server, certificates=listen)
+
+    async def start(self) -> str:
+        """Build, secure and open the server; returns the endpoint URL (the real port if 0 was asked)."""
+        cfg, sec = self.config, self.config.security
+        await self.build()
+        server = self.server
+        assert server is not None
         started = False
         try:
-            await self._configure(server)
             await server.start()
             started = True
             if server.bserver is not None and urlparse(cfg.endpoint).port == 0:
@@ -178,25 +250,29 @@ class DispatchServer:
                 await server.stop()
             else:  # asyncua stops its internal server itself when start() fails, not before
                 await server.iserver.stop()
+            self.pool.close()
             raise
-        self._unsubscribe_audit = self.handle.add_audit_listener(self._record)
         log.info("dispatch OPC UA server on %s (%s), users file %s", self.endpoint_url,
                  ", ".join(f"{p}/{m}" for p in sec.policies for m in sec.modes)
                  + (", None" if sec.allow_none_endpoint else ""), sec.users_file)
         return self.endpoint_url
 
-    async def _configure(self, server: Server) -> None:
+    async def _configure(self, server: LimitedServer, certificates: bool = True) -> None:
         cfg, sec = self.config, self.config.security
         server.set_endpoint(cfg.endpoint)
         server.set_server_name(cfg.server_name)
         server.product_uri = "urn:oilpipe"
         server.manufacturer_name = "oilpipe"
         await server.set_application_uri(cfg.application_uri)
-        host = urlparse(cfg.endpoint).hostname
-        await asyncio.to_thread(ensure_server_certificate, sec.certificate, sec.private_key, cfg.application_uri,
-                                host, sec.hostnames, sec.certificate_days)
-        await server.load_certificate(str(sec.certificate))
-        await server.load_private_key(str(sec.private_key))
+        info = build_info()
+        await server.set_build_info(info["product_uri"], info["manufacturer_name"], info["product_name"],
+                                    info["software_version"], info["build_number"], info["build_date"])
+        if certificates:
+            host = urlparse(cfg.endpoint).hostname
+            await asyncio.to_thread(ensure_server_certificate, sec.certificate, sec.private_key,
+                                    cfg.application_uri, host, sec.hostnames, sec.certificate_days)
+            await server.load_certificate(str(sec.certificate))
+            await server.load_private_key(str(sec.private_key))
         policies = [getattr(ua.SecurityPolicyType, f"{p}_{m}") for p in sec.policies for m in sec.modes]
         if sec.allow_none_endpoint:
             policies.append(ua.SecurityPolicyType.NoSecurity)
@@ -207,18 +283,47 @@ class DispatchServer:
             tokens.append(ua.AnonymousIdentityToken)
         server.set_identity_tokens(tokens)
         server.set_certificate_validator(self.trust.validate)
+        await self._capabilities(server)
         idx = await server.register_namespace(NAMESPACE_URI)
-        core = self.handle.core
-        variables = pipeline_variables(self.plant, dict(core.validator.ranges), core.cycle_s)
-        variables += alarm_variables(self.evaluator.defs)
+        st = self.static
+        ranges = {k: (float(v[0]), float(v[1])) for k, v in st["ranges"].items()}
+        variables = pipeline_variables(self.plant, ranges, float(st["cycle_s"]))
         self.space = await build_space(server, idx, variables, pipeline_methods(), _refuse_direct_call)
-        self.events = AlarmEvents(server, self.space, self.evaluator.defs)
-        await self.events.declare()
-        self.commands.bind(server, self.space, self.book, self.events)
-        self.server = server
+        self.conditions = AlarmConditions(server, self.space, self.defs)
+        await self.conditions.declare()
+        self.commands.bind(server, self.space, self.conditions, self._show_alarms, self._show)
         await self._publish_static()
 
-    async def _historize(self, server: Server) -> None:
+    async def _capabilities(self, server: LimitedServer) -> None:
+        """ServerProfileArray, HistoryServerCapabilities and the operation limits the server keeps."""
+        V = ua.VariantType
+        O = ua.ObjectIds  # noqa: E741
+        hist = self.config.history.enabled
+        values = [
+            (O.Server_ServerCapabilities_ServerProfileArray, list(SERVER_PROFILES), V.String),
+            (O.HistoryServerCapabilities_AccessHistoryDataCapability, hist, V.Boolean),
+            (O.HistoryServerCapabilities_AccessHistoryEventsCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_MaxReturnDataValues, HISTORY_MAX_VALUES if hist else 0, V.UInt32),
+            (O.HistoryServerCapabilities_MaxReturnEventValues, 0, V.UInt32),
+            (O.HistoryServerCapabilities_InsertDataCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_ReplaceDataCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_UpdateDataCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_DeleteRawCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_DeleteAtTimeCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_InsertEventCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_ReplaceEventCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_UpdateEventCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_DeleteEventCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_InsertAnnotationCapability, False, V.Boolean),
+            (O.HistoryServerCapabilities_ServerTimestampSupported, True, V.Boolean),
+        ]
+        for ident, value, vtype in values:
+            try:
+                await server.write_attribute_value(ua.NodeId(ident), ua.DataValue(ua.Variant(value, vtype)))
+            except Exception:  # a node this asyncua's standard address space does not have
+                log.debug("capability node %s not in the address space", ident)
+
+    async def _historize(self, server: LimitedServer) -> None:
         cfg = self.config
         assert self.space is not None
         if cfg.history.enabled:
@@ -229,21 +334,10 @@ class DispatchServer:
                 await server.historize_node_data_change(server.get_node(self.space.id(path)), period=period)
 
     async def stop(self) -> None:
-        if self._unsubscribe_audit is not None:
-            self._unsubscribe_audit()
-            self._unsubscribe_audit = None
         if self.server is not None:
             server, self.server = self.server, None
             await server.stop()
-
-    def set_plant_link(self, ok: bool) -> None:
-        """The service's view of the plant link; PlantLinkLost follows at the next publish."""
-        self._link_ok = bool(ok)
-
-    def set_historian_fault(self, message: str) -> None:
-        """The service's historian / warm-restart state cannot be written ("" when it can); HistorianFault
-        follows at the next publish."""
-        self._historian_fault = str(message or "")
+        self.pool.close()
 
     # Publication -------------------------------------------------------------------
     async def _write(self, path: str, value: Any, status: ua.StatusCode = GOOD, now: datetime | None = None) -> None:
@@ -256,7 +350,7 @@ class DispatchServer:
             status = STALE
             value = prev[0] if prev is not None else spec.initial
             if value is None:
-                value = 0.0 if spec.vtype == ua.VariantType.Double else ""
+                value = _INITIAL_VALUE.get(spec.vtype, 0.0)
         key = (value, status.value)
         if prev == key:
             return
@@ -266,91 +360,110 @@ class DispatchServer:
             nodeid, SharedValue(ua.Variant(value, spec.vtype), StatusCode=status, SourceTimestamp=now,
                                 ServerTimestamp=now))
 
+    async def _show(self, path: str, value: Any) -> None:
+        """An accepted operator write, visible (and historized, with its timestamps) at once."""
+        await self._write(path, value, GOOD)
+
+    async def _show_alarms(self, alarms: dict[str, Any]) -> None:
+        assert self.conditions is not None
+        for name, s in alarms.items():
+            if name in self.defs:
+                await self.conditions.apply(name, s)
+
     async def _publish_static(self) -> None:
         assert self.space is not None
         for spec in self.space.specs.values():
-            if not spec.path.startswith("Alarms/"):
-                await self._write(spec.path, spec.initial if spec.initial is not None else
-                                  _INITIAL_VALUE.get(spec.vtype, 0.0), INITIAL)
-        core = self.handle.core
-        tuning = core.pid.tuning
-        await self._write("Tuning/OperatingController", core.operating_name)
-        await self._write("Tuning/CycleTime", float(core.cycle_s))
-        await self._write("Tuning/PidGain", float(tuning.kc))
-        await self._write("Tuning/PidIntegralTime", float(tuning.ti_s))
-        await self._write("Tuning/SetpointMinInterval", float(self.config.commands.setpoint_min_interval_s))
-        await self._write("FlowSetpoint", float(core.op.setpoint_m3_s))
-        await self._write("FlowSetpointActive", float(core.op.setpoint_m3_s))
-        await self._write("ControlState", str(core.modes.mode))
+            initial = spec.initial if spec.initial is not None else _INITIAL_VALUE.get(spec.vtype, 0.0)
+            await self._write(spec.path, initial, GOOD if spec.path in _COUNTS else INITIAL)
+        st = self.static
+        await self._write("Tuning/OperatingController", str(st["operating"]))
+        await self._write("Tuning/CycleTime", float(st["cycle_s"]))
+        await self._write("Tuning/PidGain", float(st["pid_kc"]))
+        await self._write("Tuning/PidIntegralTime", float(st["pid_ti_s"]))
+        await self._write("Tuning/SetpointMinInterval", float(st["setpoint_min_interval_s"]))
 
-    def _values(self, res: CycleResult) -> list[tuple[str, Any, ua.StatusCode]]:
-        h, core = self.handle, self.handle.core
-        pv, bad, d = res.pv, res.bad, res.diagnostics
-
-        def measured(tag: str, value: float) -> tuple[Any, ua.StatusCode]:
-            # With the link down the service publishes its last result again: nothing in it is fresh.
-            return value, (STALE if tag in bad or not self._link_ok else GOOD)
-
-        def diag(key: str) -> Any:
-            v = d.get(key)
-            return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else None
-
-        target = self.commands.setpoint_target
-        if target is not None and (abs(res.setpoint_m3_s - target) < 1e-12 or core.op.setpoint_m3_s == target):
-            self.commands.setpoint_target = target = None
-        operation = _OPERATION.get(res.mode) or (core.operating_name if res.mode == Mode.AUTO
-                                                  else res.fallback_kind or "pid")
-        unreachable = res.status == "setpoint_unreachable" or bool(d.get("setpoint_unreachable", False))
-        qp = d.get("qp_status")
+    def _values(self, snap: dict[str, Any], link_ok: bool) -> list[tuple[str, Any, ua.StatusCode]]:
+        target = snap.get("setpoint_target")
         out: list[tuple[str, Any, ua.StatusCode]] = [
-            ("FlowSetpoint", float(target if target is not None else res.setpoint_m3_s), GOOD),
-            ("FlowSetpointActive", float(res.setpoint_m3_s), GOOD),
-            ("ControlState", str(res.mode), GOOD),
-            ("OperationMode", operation, GOOD),
-            ("ModeReason", res.reason, GOOD),
-            ("FallbackReason", res.reason if res.mode == Mode.FALLBACK else "", GOOD),
-            ("ControllerStatus", res.status, GOOD),
-            ("Flow", *measured("flow_m3_s", pv.flow_m3_s)),
-            ("FlowEstimate", diag("flow_estimate_m3_s"), GOOD),
-            ("DisturbanceEstimate", diag("disturbance_estimate_m3_s"), GOOD),
-            ("ModelParameterA", diag("a_hat"), GOOD),
-            ("SetpointReachable", not unreachable, GOOD),
-            ("PlantLinkOk", self._link_ok and not self.book.states["PlantLinkLost"].active, GOOD),
-            ("BadSignals", ", ".join(f"{t}:{r}" for t, r in sorted(bad.items())), GOOD),
-            ("ControllerTime", float(res.t_s), GOOD),
-            ("CycleCount", int(h.cycle_count), GOOD),
-            ("CycleOverruns", int(h.overruns), GOOD),
-            ("LastCycleMs", float(h.last_cycle_ms), GOOD),
-            ("SolverStatus", str(qp) if isinstance(qp, str) and qp else "none", GOOD),
-            ("Tuning/SetpointRampRate", float(h.setpoint_rate_m3_s_per_min), GOOD),
+            ("FlowSetpoint", float(target if target is not None else snap["setpoint"]), GOOD),
+            ("CycleCount", int(snap["cycle_count"]), GOOD),
+            ("CycleOverruns", int(snap["overruns"]), GOOD),
+            ("Tuning/SetpointRampRate", float(snap["ramp_rate"]), GOOD),
         ]
-        manual = core.op.manual_speeds if res.mode == Mode.MANUAL else None
+        res = snap.get("res")
+        if res is None:  # no cycle yet: the operator state only
+            out.append(("ControlState", str(snap["mode"]), GOOD))
+            return out
+        pv, bad, d = res["pv"], res["bad"], res["diag"]
+
+        def measured(tag: str, value: float | None) -> tuple[Any, ua.StatusCode]:
+            # With the link down the service publishes its last result again: nothing in it is fresh.
+            return value, (STALE if tag in bad or not link_ok else GOOD)
+
+        mode = res["mode"]
+        operation = _OPERATION.get(mode) or (str(self.static["operating"]) if mode == str(Mode.AUTO)
+                                             else res["fallback_kind"] or "pid")
+        unreachable = res["status"] == "setpoint_unreachable" or bool(d.get("setpoint_unreachable"))
+        qp = d.get("qp_status")
+        alarms = snap.get("alarms") or {}
+        lost = bool(alarms.get("PlantLinkLost", {}).get("active"))
+        out += [
+            ("FlowSetpointActive", float(res["setpoint"]), GOOD),
+            ("ControlState", mode, GOOD),
+            ("OperationMode", operation, GOOD),
+            ("ModeReason", res["reason"], GOOD),
+            ("FallbackReason", res["reason"] if mode == str(Mode.FALLBACK) else "", GOOD),
+            ("ControllerStatus", res["status"], GOOD),
+            ("Flow", *measured("flow_m3_s", pv["flow"])),
+            ("FlowEstimate", d.get("flow_estimate_m3_s"), GOOD),
+            ("DisturbanceEstimate", d.get("disturbance_estimate_m3_s"), GOOD),
+            ("ModelParameterA", d.get("a_hat"), GOOD),
+            ("SetpointReachable", not unreachable, GOOD),
+            ("PlantLinkOk", link_ok and not lost, GOOD),
+            ("BadSignals", ", ".join(f"{t}:{r}" for t, r in sorted(bad.items())), GOOD),
+            ("ControllerTime", float(res["t_s"]), GOOD),
+            ("LastCycleMs", float(snap["last_cycle_ms"]), GOOD),
+            ("SolverStatus", str(qp) if isinstance(qp, str) and qp else "none", GOOD),
+            ("Lineup/Active", str(d.get("lineup") or ""), GOOD),
+            ("Lineup/Advised", str(d.get("lineup_advice") or ""), GOOD),
+            ("Lineup/Ranges", str(d.get("lineup_ranges") or ""), GOOD),
+            ("Lineup/Change", str(d.get("lineup_change") or ""), GOOD),
+        ]
+        manual = snap.get("manual")
         for k, st in enumerate(self.plant.pipeline.stations[:2]):
             p, tag = f"Stations/{st.name}", st.name.lower()
             out += [
-                (f"{p}/SpeedCommand", float(res.speeds[k]), GOOD),
-                (f"{p}/ManualSpeed", float(manual[k] if manual else res.speeds[k]), GOOD),
-                (f"{p}/ActualSpeed", *measured(f"{tag}_speed", pv.speeds[k])),
-                (f"{p}/SuctionPressure", *measured(f"{tag}_suction_pressure_bar", pv.suction_bar[k])),
-                (f"{p}/DischargePressure", *measured(f"{tag}_discharge_pressure_bar", pv.discharge_bar[k])),
-                (f"{p}/Running", bool(res.run[k]), GOOD),
+                (f"{p}/SpeedCommand", float(res["speeds"][k]), GOOD),
+                (f"{p}/ManualSpeed", float(manual[k] if manual else res["speeds"][k]), GOOD),
+                (f"{p}/ActualSpeed", *measured(f"{tag}_speed", pv["speeds"][k])),
+                (f"{p}/SuctionPressure", *measured(f"{tag}_suction_pressure_bar", pv["suction"][k])),
+                (f"{p}/DischargePressure", *measured(f"{tag}_discharge_pressure_bar", pv["discharge"][k])),
+                (f"{p}/Running", bool(res["run"][k]), GOOD),
             ]
         return out
 
-    async def publish(self, result: CycleResult) -> None:
-        """Once per cycle, after ``handle.publish``: values, then alarms and their events."""
+    async def publish(self, snapshot: dict[str, Any]) -> None:
+        """One snapshot of the cycle process: values, then the alarms (an event for each new EventId)."""
         if self.server is None:
             return
         t0 = time.perf_counter()
-        now = datetime.now(UTC)
-        verdicts = self.evaluator.evaluate(result, self.book.levels(), self._link_ok, self._historian_fault)
-        changed = self.book.update(verdicts, time.time())
-        for path, value, status in self._values(result):
-            await self._write(path, value, status, now)
-        assert self.events is not None
-        for name in changed:
-            s = self.book.states[name]
-            (log.warning if s.active else log.info)("alarm %s %s: %s", name, "active" if s.active else "cleared",
-                                                    s.message)
-            await self.events.fire(s)
+        self.snapshot, self.stale = snapshot, False
+        await self._publish_values(snapshot, bool(snapshot.get("link_up", True)))
+        assert self.conditions is not None
+        for name, s in (snapshot.get("alarms") or {}).items():
+            if name in self.defs:
+                await self.conditions.apply(name, s)
         self.publish_ms = (time.perf_counter() - t0) * 1e3
+
+    async def _publish_values(self, snapshot: dict[str, Any], link_ok: bool) -> None:
+        now = datetime.now(UTC)
+        for path, value, status in self._values(snapshot, link_ok):
+            await self._write(path, value, status, now)
+
+    async def mark_stale(self) -> None:
+        """The cycle process sends nothing (hung, restarting): the last values stay, Uncertain."""
+        if self.server is None or self.snapshot is None or self.stale:
+            return
+        self.stale = True
+        await self._publish_values(self.snapshot, False)
+

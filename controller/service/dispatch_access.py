@@ -24,6 +24,7 @@ asyncua's defaults are open and are all replaced here:
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -35,7 +36,15 @@ from asyncua.server.internal_server import InternalServer
 from asyncua.server.internal_session import InternalSession, SessionState
 from asyncua.server.user_managers import UserManager
 
-from controller.service.dispatch_users import Role, UserStore
+from controller.service.dispatch_limits import (
+    VERDICT,
+    HashPool,
+    LoginGuard,
+    LoginVerdict,
+    NetStats,
+    PoolBusy,
+)
+from controller.service.dispatch_users import Role, UserStore, verify_password
 
 __all__ = [
     "PERMISSIONS",
@@ -87,9 +96,64 @@ def may(user: Any, permission: str) -> bool:
 
 
 class DispatchUserManager(UserManager):
-    def __init__(self, store: UserStore, anonymous_viewer: bool = False):
+    """Names, roles and scrypt hashes from the users file; the checks run before asyncua asks.
+
+    :meth:`verify` is the sign-in (the dispatch processor awaits it before
+    asyncua's synchronous ActivateSession): the client address's and the
+    user name's lockouts first, then the hash on the :class:`HashPool`'s
+    threads. :meth:`get_user` (asyncua's hook, on the loop) only reads the
+    verdict and never hashes.
+    """
+
+    def __init__(self, store: UserStore, anonymous_viewer: bool = False, guard: LoginGuard | None = None,
+                 pool: HashPool | None = None, stats: NetStats | None = None):
         self.store = store
         self.anonymous_viewer = anonymous_viewer
+        self.guard = guard
+        self.pool = pool
+        self.stats = stats or NetStats()
+
+    async def verify(self, address: str, username: str, password: str) -> LoginVerdict:
+        store = self.store
+        if self.guard is not None and (left := self.guard.refused(address)) > 0:
+            self.stats.login("address_locked")
+            log.warning("login of %r from %s refused: the address is locked out for %.0f s more", username,
+                        address, left)
+            return LoginVerdict(username, password, None, "address locked out")
+        if (left := store.locked(username, address)) > 0:
+            self.stats.login("user_locked")
+            log.warning("login of %r from %s refused: locked out for %.0f s more", username, address, left)
+            self._failed(address, username, count_name=False)
+            return LoginVerdict(username, password, None, "user locked out")
+        rec = store.cached(username, password)
+        if rec is None:
+            try:
+                if self.pool is None:
+                    good = verify_password(password, store.hash_of(username))
+                else:
+                    good = await self.pool.run(verify_password, password, store.hash_of(username))
+            except PoolBusy:
+                self.stats.login("busy")
+                log.warning("login of %r from %s refused: too many sign-ins waiting", username, address)
+                return LoginVerdict(username, password, None, "busy")
+            rec = store.lookup(username) if good else None
+        if rec is None:
+            self.stats.login("failed")
+            self._failed(address, username)
+            log.warning("login refused for user %r from %s", username, address)
+            return LoginVerdict(username, password, None, "bad user name or password")
+        store.succeeded(username, password, address)
+        if self.guard is not None:
+            self.guard.succeeded(address)
+        self.stats.login("ok")
+        return LoginVerdict(username, password, rec)
+
+    def _failed(self, address: str, username: str, count_name: bool = True) -> None:
+        if count_name:
+            self.store.failed(username)
+        if self.guard is not None and self.guard.failed(address):
+            log.warning("client address %s locked out for %.0f s after %d failed logins", address,
+                        self.guard.lockout_s, self.guard.max_failures)
 
     def get_user(self, iserver, username=None, password=None, certificate=None) -> User | None:
         # ``certificate`` is the secure channel's certificate for every token type, so a
@@ -99,9 +163,12 @@ class DispatchUserManager(UserManager):
                 return DispatchUser(role=UserRole.User, name="anonymous", dispatch_role="viewer", anonymous=True)
             log.warning("anonymous session refused")
             return None
-        rec = self.store.authenticate(username, password or "")
+        verdict = VERDICT.get()
+        if verdict is None or verdict.username != username or verdict.password != (password or ""):
+            log.warning("login of %r refused: not checked before activation", username)
+            return None  # never a password hash on the serving loop
+        rec = verdict.record
         if rec is None:
-            log.warning("login refused for user %r", username)
             return None
         log.info("user %r signed in (%s)", rec.name, rec.role)
         return DispatchUser(role=UserRole.User, name=rec.name, dispatch_role=rec.role)
@@ -162,6 +229,10 @@ class DispatchSession(InternalSession):
             raise ua.uaerrors.BadUserAccessDenied
         return self.user
 
+    evicted: bool = False
+    detached_at: float | None = None
+    """When its connection went while it was kept for its subscriptions (monotonic); None while attached."""
+
     def activate_session(self, params: ua.ActivateSessionParameters, peer_certificate: bytes | None):
         if not peer_certificate:  # None (or b"") on an unsecured channel
             if not self.allow_none:
@@ -169,7 +240,11 @@ class DispatchSession(InternalSession):
                 raise ServiceError(ua.StatusCodes.BadSecurityModeRejected)
         else:
             self.trust.check_channel_certificate(peer_certificate)
+        first = self.state == SessionState.Created
+        if first:
+            self.iserver.make_room_for_a_session()
         result = super().activate_session(params, peer_certificate)
+        self.detached_at = None
         if not isinstance(self.user, DispatchUser):
             raise ServiceError(ua.StatusCodes.BadIdentityTokenRejected)
         return result
@@ -300,11 +375,36 @@ class DispatchSession(InternalSession):
 class DispatchInternalServer(InternalServer):
     """asyncua's internal server with :class:`DispatchSession` for every client session."""
 
-    def __init__(self, user_manager: DispatchUserManager, gate: Gate, trust: Any, allow_none: bool):
+    def __init__(self, user_manager: DispatchUserManager, gate: Gate, trust: Any, allow_none: bool,
+                 max_sessions: int = 50):
         super().__init__(user_manager=user_manager)
         self.allow_remote_admin = False
         self.gate, self.trust, self.allow_none = gate, trust, allow_none
+        self.max_sessions = max_sessions
         self._by_connection: dict[Any, InternalSession] = {}
+        self.sessions_evicted = 0
+        # asyncua's own process-wide count of activated sessions is ours to judge (make_room_for_a_session).
+        InternalSession.max_connections = 1 << 30
+
+    def active_sessions(self) -> list[DispatchSession]:
+        return [s for s in self._external_sessions.values()
+                if isinstance(s, DispatchSession) and s.state == SessionState.Activated and not s.evicted]
+
+    def make_room_for_a_session(self) -> None:
+        """At most ``max_sessions`` activated sessions: the oldest one without a connection (kept for its
+        subscriptions after its client vanished) makes room; when every one is attached, BadTooManySessions."""
+        active = self.active_sessions()
+        if len(active) < self.max_sessions:
+            return
+        detached = sorted((s for s in active if s.detached_at is not None), key=lambda s: s.detached_at)
+        if not detached:
+            log.warning("session refused: %d sessions active (limits.max_sessions)", len(active))
+            raise ServiceError(ua.StatusCodes.BadTooManySessions)
+        victim = detached[0]
+        log.info("session %s without a connection closed to make room", victim.name)
+        self.sessions_evicted += 1
+        victim.evicted = True  # counted as gone at once; closed (with its subscriptions) right after
+        asyncio.get_running_loop().create_task(victim.close_session(True))
 
     def create_session(self, name: Any, user: User | None = None, external: bool = False):
         # asyncua runs every request of a connection in the connection's *latest* session, whatever

@@ -30,9 +30,13 @@ the threshold by ``HYSTERESIS_BAR``.
 
 from __future__ import annotations
 
+import uuid
+from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
-from controller.core import CycleResult
+if TYPE_CHECKING:  # the dispatch process does not import the numerics
+    from controller.core import CycleResult
 from controller.modes import Mode
 from controller.service.dispatch_config import AlarmConfig
 from oilpipe.config import PlantConfig
@@ -40,6 +44,7 @@ from oilpipe.config import PlantConfig
 __all__ = ["AlarmDef", "Verdict", "AlarmState", "AlarmEvaluator", "AlarmBook", "alarm_definitions"]
 
 HYSTERESIS_BAR = 0.2
+KNOWN_EVENT_IDS = 32
 SEV_HIGH, SEV_HIGHHIGH = 600, 900
 
 
@@ -220,10 +225,31 @@ class AlarmState:
     """EventId of the last event fired for this alarm: what an Acknowledge must name."""
     acked_by: str = ""
     comment: str = ""
+    known_ids: deque = field(default_factory=lambda: deque(maxlen=KNOWN_EVENT_IDS))
+    """EventIds of this alarm's recent events: an Acknowledge naming one of them after the alarm was
+    acknowledged is BadConditionBranchAlreadyAcked, not BadEventIdUnknown."""
+    last_severity: int = 0
+    """Severity of the event before the last one (LastSeverity of the condition)."""
+    severity_of_last_event: int = 0
 
     @property
     def retain(self) -> bool:
         return self.active or not self.acked
+
+    def new_event(self) -> bytes:
+        """A fresh EventId for the event about to be fired for this state."""
+        self.last_severity = self.severity_of_last_event or max(1, self.severity)
+        self.event_id = uuid.uuid4().bytes
+        self.known_ids.append(self.event_id)
+        self.severity_of_last_event = max(1, self.severity)
+        return self.event_id
+
+    def to_doc(self) -> dict[str, Any]:
+        return {"active": self.active, "acked": self.acked, "severity": max(1, self.severity),
+                "last_severity": self.last_severity or max(1, self.severity), "level": self.level,
+                "message": self.message, "changed_wall": self.changed_wall,
+                "event_id": self.event_id.hex() if self.event_id else "", "acked_by": self.acked_by,
+                "comment": self.comment, "retain": self.retain}
 
 
 class AlarmBook:
@@ -258,10 +284,12 @@ class AlarmBook:
         s = self.states.get(name)
         if s is None:
             return "unknown"
-        if event_id is not None and event_id != s.event_id:
+        if event_id is not None and event_id not in s.known_ids:
             return "event_id"
         if s.acked:
             return "already"
+        if event_id is not None and event_id != s.event_id:
+            return "event_id"  # an older event of a condition that changed since: name the latest
         s.acked, s.acked_by, s.comment = True, user, comment
         return "ok"
 

@@ -1,4 +1,4 @@
-"""Operator writes and method calls, checked and handed to the controller handle.
+"""Operator writes and method calls: the request's own checks here, the rest in the cycle process.
 
 This is the :class:`~controller.service.dispatch_access.Gate` of the
 dispatch sessions: the session gives it the signed-in user with every write
@@ -9,44 +9,53 @@ failure is the status code the client gets (nothing is changed then):
    IndexRange (``BadNotWritable``, ``BadWriteNotSupported``)
 2. the user's role (``BadUserAccessDenied``)
 3. the variant type, exactly the node's DataType (``BadTypeMismatch``)
-4. the state: ManualSpeed only in Manual, mode commands only where the mode
-   machine allows them (``BadInvalidState``); setpoint writes no closer
-   together than ``setpoint_min_interval_s`` (``BadTooManyOperations``)
-5. the range (``BadOutOfRange``), by the handle
 
-The handle audits what it accepts or refuses; refusals decided here are
-audited here, with the user, in the same :class:`AuditRecord` form.
+then the command goes over the channel to the cycle process
+(:class:`~controller.service.dispatch_desk.OperatorDesk`), which answers:
+
+4. the state: ManualSpeed only in Manual, a mode command only where the
+   mode machine allows it and none while another waits for the next cycle
+   (``BadInvalidState``)
+5. the range (``BadOutOfRange``)
+6. the rate: setpoint writes no closer together than
+   ``setpoint_min_interval_s`` of model time (``BadTooManyOperations``)
+
+A command the cycle process cannot answer now is ``BadCommunicationError``
+(no channel), ``BadTimeout`` (no answer within ``COMMAND_TIMEOUT_S``) or
+``BadTooManyOperations`` (too many waiting). Refusals decided here are
+audited here, with the user, and sent to the service's historian.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from asyncua import Server, ua
 
-from controller.modes import Mode
 from controller.service.dispatch_access import DispatchUser, may
-from controller.service.dispatch_alarms import AlarmBook
 from controller.service.dispatch_config import CommandConfig
-from controller.service.dispatch_events import AlarmEvents
+from controller.service.dispatch_events import CONDITION_METHODS, AlarmConditions
 from controller.service.dispatch_space import Space
-from controller.service.handle import AuditRecord, ControllerHandle, RequestRefused
+from controller.service.handle import AuditRecord
 
-__all__ = ["DispatchCommands", "MODE_COMMANDS"]
+__all__ = ["DispatchCommands", "MODE_COMMANDS", "COMMAND_TIMEOUT_S"]
 
 audit_log = logging.getLogger("controller.service.dispatch.audit")
 
 MODE_COMMANDS = {"auto": "auto", "manual": "manual", "fallback": "fallback"}
-ACKNOWLEDGE = ua.NodeId(ua.ObjectIds.AcknowledgeableConditionType_Acknowledge)
+COMMAND_TIMEOUT_S = 2.0
+"""Longest wait for the cycle process's answer to one command. [s]"""
 
 S = ua.StatusCodes
 
+Request = Callable[[dict[str, Any]], Awaitable[dict[str, Any]]]
+
 
 def _code(name: str) -> ua.StatusCode:
-    return ua.StatusCode(getattr(S, name, S.BadInternalError))
+    return ua.StatusCode(getattr(S, str(name), S.BadInternalError))
 
 
 def _result(code: int | ua.StatusCode, outputs: list[ua.Variant] | None = None, n_in: int = 0,
@@ -60,35 +69,31 @@ def _result(code: int | ua.StatusCode, outputs: list[ua.Variant] | None = None, 
 
 
 class DispatchCommands:
-    def __init__(
-        self,
-        handle: ControllerHandle,
-        cfg: CommandConfig,
-        audit: Callable[[AuditRecord], None],
-    ):
-        self.handle = handle
+    def __init__(self, request: Request, cfg: CommandConfig, audit: Callable[[AuditRecord], None],
+                 stations: list[str]):
+        self.request = request
+        """Sends one command to the cycle process and returns its answer (``{"code": ..., ...}``)."""
         self.cfg = cfg
         self._audit = audit
+        self.stations = stations
         self.server: Server | None = None
         self.space: Space | None = None
-        self.book: AlarmBook | None = None
-        self.events: AlarmEvents | None = None
-        self.setpoint_target: float | None = None
-        self._last_setpoint_write = -float("inf")
+        self.conditions: AlarmConditions | None = None
+        self.on_alarms: Callable[[dict[str, Any]], Awaitable[None]] | None = None
+        """Shows alarm states an answer carries (an acknowledgement) at once."""
         self.refusals = 0
 
-    def bind(self, server: Server, space: Space, book: AlarmBook, events: AlarmEvents) -> None:
-        self.server, self.space, self.book, self.events = server, space, book, events
+    def bind(self, server: Server, space: Space, conditions: AlarmConditions,
+             on_alarms: Callable[[dict[str, Any]], Awaitable[None]],
+             write: Callable[[str, Any], Awaitable[None]]) -> None:
+        self.server, self.space, self.conditions, self.on_alarms = server, space, conditions, on_alarms
+        self._show = write
 
     # Audit -----------------------------------------------------------------------
     def refused(self, user: DispatchUser, action: str, value: Any, code: str, detail: str) -> None:
         self.refusals += 1
         audit_log.warning("refused %s by %s: %r -> %s (%s)", action, user.label, value, code, detail)
         self._audit(AuditRecord(time.time(), user.label, action, repr(value), False, f"{code}: {detail}"))
-
-    def accepted(self, user: DispatchUser, action: str, value: Any, detail: str = "") -> None:
-        audit_log.info("accepted %s by %s: %r %s", action, user.label, value, detail)
-        self._audit(AuditRecord(time.time(), user.label, action, repr(value), True, detail))
 
     # Gate ------------------------------------------------------------------------
     def owns(self, nodeid: ua.NodeId) -> bool:
@@ -106,12 +111,19 @@ class DispatchCommands:
 
     def user_executable(self, user: DispatchUser, nodeid: ua.NodeId) -> bool | None:
         m = self.space.methods.get(nodeid) if self.space else None
-        return None if m is None else may(user, m.permission)
+        if m is not None:
+            return may(user, m.permission)
+        if self.conditions is not None and nodeid in self.conditions.methods:
+            return self.conditions.methods[nodeid][1] == "Acknowledge" and may(user, "operate")
+        return None
 
-    async def _show(self, path: str, value: Any, vtype: ua.VariantType) -> None:
-        """An accepted write is visible at once in the node (the next cycle confirms it)."""
-        assert self.server is not None and self.space is not None
-        await self.server.write_attribute_value(self.space.id(path), ua.DataValue(ua.Variant(value, vtype)))
+    async def _command(self, user: DispatchUser, doc: dict[str, Any]) -> dict[str, Any]:
+        out = await self.request({**doc, "user": user.label})
+        code = str(out.get("code", "BadInternalError"))
+        if out.get("local"):  # not decided by the cycle process (no channel, no answer): audited here
+            self.refused(user, f"{doc.get('op')}", doc.get("value", doc.get("command")), code,
+                         str(out.get("message", "")))
+        return out
 
     async def write(self, user: DispatchUser, wv: ua.WriteValue) -> ua.StatusCode:
         assert self.space is not None
@@ -134,52 +146,37 @@ class DispatchCommands:
             got = variant.VariantType.name if variant is not None else "nothing"
             self.refused(user, action, value, "BadTypeMismatch", f"{got} written, {spec.vtype.name} expected")
             return ua.StatusCode(S.BadTypeMismatch)
-        try:
-            return await self._apply_write(user, spec.path, value)
-        except RequestRefused as exc:  # the handle audited it
-            return _code(exc.code)
-
-    async def _apply_write(self, user: DispatchUser, path: str, value: Any) -> ua.StatusCode:
-        h = self.handle
+        path = spec.path
         if path == "FlowSetpoint":
-            now = time.monotonic()
-            wait = self.cfg.setpoint_min_interval_s - (now - self._last_setpoint_write)
-            if wait > 0:
-                self.refused(user, "write FlowSetpoint", value, "BadTooManyOperations",
-                             f"setpoint changes are rate-limited: next in {wait:.1f} s")
-                return ua.StatusCode(S.BadTooManyOperations)
-            h.set_setpoint(value, user.label)
-            self._last_setpoint_write = now
-            self.setpoint_target = float(value)
-            await self._show(path, float(value), ua.VariantType.Double)
-            return ua.StatusCode(S.Good)
-        if path.startswith("Stations/") and path.endswith("/ManualSpeed"):
-            station = path.split("/")[1]
-            k = [s.name for s in h.core.plant.pipeline.stations].index(station)
-            if h.mode != Mode.MANUAL:
-                self.refused(user, f"write {path}", value, "BadInvalidState", f"manual speeds only in Manual, not {h.mode}")
-                return ua.StatusCode(S.BadInvalidState)
-            h.set_manual_speed(k, value, user.label)
-            await self._show(path, float(value), ua.VariantType.Double)
-            return ua.StatusCode(S.Good)
-        if path == "Tuning/SetpointRampRate":
-            hi = self.cfg.ramp_rate_max_m3_s_per_min
-            if not (0.0 < value <= hi):
-                self.refused(user, f"write {path}", value, "BadOutOfRange", f"ramp rate outside (0, {hi}] m3/s/min")
-                return ua.StatusCode(S.BadOutOfRange)
-            old = h.setpoint_rate_m3_s_per_min
-            h.setpoint_rate_m3_s_per_min = float(value)
-            self.accepted(user, f"write {path}", value, f"was {old}")
-            await self._show(path, float(value), ua.VariantType.Double)
-            return ua.StatusCode(S.Good)
-        self.refused(user, f"write {path}", value, "BadNotWritable", "no handler")
-        return ua.StatusCode(S.BadNotWritable)
+            doc: dict[str, Any] = {"op": "setpoint", "value": float(value)}
+        elif path.startswith("Stations/") and path.endswith("/ManualSpeed"):
+            doc = {"op": "manual_speed", "station": self.stations.index(path.split("/")[1]), "value": float(value)}
+        elif path == "Tuning/SetpointRampRate":
+            doc = {"op": "ramp_rate", "value": float(value)}
+        else:
+            self.refused(user, action, value, "BadNotWritable", "no handler")
+            return ua.StatusCode(S.BadNotWritable)
+        out = await self._command(user, doc)
+        if out.get("code") == "Good":
+            # The accepted value at once, with its timestamps (the history keeps every accepted write).
+            await self._show(path, float(value))
+        return _code(out.get("code", "BadInternalError"))
 
     async def call(self, user: DispatchUser, req: ua.CallMethodRequest) -> ua.CallMethodResult | None:
         assert self.space is not None
         args = list(req.InputArguments or [])
-        if req.MethodId == ACKNOWLEDGE and self.events is not None and self.events.name_of(req.ObjectId):
-            return await self._acknowledge(user, req.ObjectId, args)
+        cond = self.conditions
+        if cond is not None:
+            if req.MethodId in CONDITION_METHODS and cond.name_of(req.ObjectId):
+                return await self._condition_method(user, cond.name_of(req.ObjectId), CONDITION_METHODS[req.MethodId],
+                                                    args)
+            if req.MethodId in cond.methods:
+                name, method = cond.methods[req.MethodId]
+                if req.ObjectId != cond.conditions[name]:
+                    self.refused(user, f"call {method}", None, "BadMethodInvalid", f"not a method of "
+                                 f"{req.ObjectId.to_string()}")
+                    return _result(S.BadMethodInvalid)
+                return await self._condition_method(user, name, method, args)
         m = self.space.methods.get(req.MethodId)
         if m is None:
             if self.space.owns(req.MethodId):
@@ -205,49 +202,43 @@ class DispatchCommands:
         if any(not c.is_good() for c in codes):
             self.refused(user, action, [a.Value for a in args], "BadTypeMismatch", "argument type")
             return _result(S.BadTypeMismatch, arg_codes=codes)
-        try:
-            if m.path in ("Start", "Stop"):
-                self.handle.request(m.path.lower(), user.label)
-                return _result(S.Good)
-            if m.path == "SetMode":
-                wanted = str(args[0].Value)
-                command = MODE_COMMANDS.get(wanted.strip().lower())
-                if command is None:
-                    self.refused(user, action, wanted, "BadInvalidArgument", "modes are Auto, Manual, Fallback")
-                    return _result(S.BadInvalidArgument, n_in=1,
-                                   arg_codes=[ua.StatusCode(S.BadInvalidArgument)])
-                self.handle.request(command, user.label)
-                if command == "manual":
-                    self._seed_manual_speeds(user)
-                return _result(S.Good, n_in=1)
-            if m.path == "AcknowledgeAll":
-                n = await self.acknowledge_all(user)
-                return _result(S.Good, outputs=[ua.Variant(n, ua.VariantType.UInt32)])
-        except RequestRefused as exc:  # the handle audited it
-            return _result(_code(exc.code), n_in=len(args))
+        if m.path in ("Start", "Stop"):
+            out = await self._command(user, {"op": "command", "command": m.path.lower()})
+            return _result(_code(out["code"]))
+        if m.path == "SetMode":
+            wanted = str(args[0].Value)
+            command = MODE_COMMANDS.get(wanted.strip().lower())
+            if command is None:
+                self.refused(user, action, wanted, "BadInvalidArgument", "modes are Auto, Manual, Fallback")
+                return _result(S.BadInvalidArgument, n_in=1, arg_codes=[ua.StatusCode(S.BadInvalidArgument)])
+            out = await self._command(user, {"op": "command", "command": command})
+            return _result(_code(out["code"]), n_in=1)
+        if m.path == "ApplyLineup":
+            text = str(args[0].Value or "")
+            names = [n.strip() for n in text.replace(",", "+").split("+") if n.strip()]
+            out = await self._command(user, {"op": "lineup", "stations": names})
+            outputs = [ua.Variant(str(out.get("change", "")), ua.VariantType.String)] if out.get("code") == "Good" else []
+            return _result(_code(out["code"]), outputs=outputs, n_in=1)
+        if m.path == "AcknowledgeAll":
+            out = await self._command(user, {"op": "ack_all"})
+            if out.get("code") != "Good":
+                return _result(_code(out["code"]))
+            if self.on_alarms is not None:
+                await self.on_alarms(out.get("alarms") or {})
+            return _result(S.Good, outputs=[ua.Variant(int(out.get("count", 0)), ua.VariantType.UInt32)])
         self.refused(user, action, None, "BadMethodInvalid", "no handler")
         return _result(S.BadMethodInvalid)
 
-    def _seed_manual_speeds(self, user: DispatchUser) -> None:
-        """Enter Manual at the speeds running now.
-
-        The core keeps the manual speeds of an earlier Manual period and only
-        seeds them from the applied speeds the first time; queueing the
-        current speeds after the mode request makes every entry bumpless.
-        """
-        core = self.handle.core
-        for k, speed in enumerate(core.applied):
-            st = core.plant.pipeline.stations[k]
-            if st.speed_min <= speed <= st.speed_max:
-                self.handle.set_manual_speed(k, speed, user.label)
-
-    async def _acknowledge(self, user: DispatchUser, condition: ua.NodeId, args: list[ua.Variant]) -> ua.CallMethodResult:
-        assert self.events is not None and self.book is not None
-        name = self.events.name_of(condition)
-        action = f"acknowledge {name}"
+    async def _condition_method(self, user: DispatchUser, name: str, method: str,
+                                args: list[ua.Variant]) -> ua.CallMethodResult:
+        action = f"{method.lower()} {name}"
         if not may(user, "operate"):
-            self.refused(user, action, None, "BadUserAccessDenied", f"role {user.dispatch_role} may not acknowledge")
+            self.refused(user, action, None, "BadUserAccessDenied", f"role {user.dispatch_role} may not {method}")
             return _result(S.BadUserAccessDenied)
+        if method != "Acknowledge":
+            # The alarms are the controller's own and always enabled; comments go with an acknowledgement.
+            self.refused(user, action, None, "BadNotSupported", f"{method} is not supported on the alarms")
+            return _result(S.BadNotSupported)
         if len(args) != 2:
             self.refused(user, action, None, "BadArgumentsMissing", "Acknowledge(EventId, Comment)")
             return _result(S.BadArgumentsMissing if len(args) < 2 else S.BadTooManyArguments)
@@ -256,23 +247,9 @@ class DispatchCommands:
             self.refused(user, action, None, "BadTypeMismatch", "EventId: ByteString, Comment: LocalizedText")
             return _result(S.BadTypeMismatch, n_in=2)
         text = comment.Value.Text if comment.Value is not None and comment.Value.Text else ""
-        outcome = self.book.acknowledge(name, ev_id.Value, user.label, text)
-        code = {"ok": "Good", "event_id": "BadEventIdUnknown", "already": "BadConditionBranchAlreadyAcked",
-                "unknown": "BadNodeIdUnknown"}[outcome]
-        if outcome != "ok":
-            self.refused(user, action, ev_id.Value.hex() if ev_id.Value else None, code, outcome)
-            return _result(_code(code), n_in=2)
-        self.accepted(user, action, text)
-        await self.events.fire(self.book.states[name])
-        return _result(S.Good, n_in=2)
+        out = await self._command(user, {"op": "ack", "name": name, "event_id": (ev_id.Value or b"").hex(),
+                                         "comment": text})
+        if out.get("code") == "Good" and self.on_alarms is not None:
+            await self.on_alarms(out.get("alarms") or {})
+        return _result(_code(out["code"]), n_in=2)
 
-    async def acknowledge_all(self, user: DispatchUser) -> int:
-        assert self.events is not None and self.book is not None
-        names = self.book.unacknowledged()
-        for name in names:
-            self.book.acknowledge(name, None, user.label, "AcknowledgeAll")
-            self.accepted(user, f"acknowledge {name}", "AcknowledgeAll")
-            await self.events.fire(self.book.states[name])
-        if not names:
-            self.accepted(user, "acknowledge all", 0, "nothing to acknowledge")
-        return len(names)

@@ -52,8 +52,19 @@ class SecurityConfig(Frozen):
         Path("pki/rejected"), description="refused client certificates are copied here for review; None: not kept"
     )
     users_file: Path = Field(Path("pki/users.toml"), description="user names, roles and password hashes")
-    max_failed_logins: int = Field(5, ge=1, le=1000, description="failed logins of one user before a lockout")
+    max_failed_logins: int = Field(
+        5, ge=1, le=1000, description="failed logins of one user name (known or not) before it is locked out"
+    )
     lockout_s: float = Field(60.0, ge=0.0, le=86400.0, description="lockout after max_failed_logins failures [s]")
+    max_failed_logins_per_address: int = Field(
+        10, ge=1, le=100000, description="failed logins from one client address (any user names) before a lockout"
+    )
+    address_window_s: float = Field(60.0, gt=0.0, le=86400.0, description="window of those failures [s]")
+    address_lockout_s: float = Field(60.0, ge=0.0, le=86400.0, description="lockout of such an address [s]")
+    hash_workers: int = Field(2, ge=1, le=16, description="threads that check passwords (scrypt), off the loop")
+    max_pending_logins: int = Field(
+        8, ge=1, le=1000, description="sign-ins waiting for a password check; one more is refused at once"
+    )
 
     @model_validator(mode="after")
     def _something_offered(self) -> SecurityConfig:
@@ -108,9 +119,26 @@ class AlarmConfig(Frozen):
 
 
 class LimitsConfig(Frozen):
-    max_sessions: int = Field(50, ge=1, le=10000)
-    max_subscriptions: int = Field(200, ge=1, le=100000)
-    max_session_timeout_s: float = Field(600.0, ge=10.0, le=86400.0)
+    """What one client, or all of them, may cost the dispatch process (docs/dispatch-opcua.md, Limits)."""
+
+    max_connections: int = Field(100, ge=1, le=10000, description="TCP connections at once (signed in or not)")
+    max_connections_per_address: int = Field(16, ge=1, le=10000, description="TCP connections from one address")
+    max_sessions: int = Field(50, ge=1, le=10000, description="activated sessions at once")
+    max_subscriptions: int = Field(200, ge=1, le=100000, description="subscriptions at once, all sessions")
+    max_session_timeout_s: float = Field(600.0, ge=10.0, le=86400.0, description="ceiling of a session timeout [s]")
+    max_message_bytes: int = Field(
+        1 << 20, ge=65536, le=64 << 20, description="largest request message (all its chunks) [bytes]"
+    )
+    max_chunk_bytes: int = Field(65535, ge=8192, le=1 << 20, description="largest message chunk [bytes]")
+    max_chunk_count: int = Field(32, ge=1, le=4096, description="most chunks of one request message")
+    hello_timeout_s: float = Field(2.0, gt=0.0, le=60.0, description="a connection must say Hello within [s]")
+    presignin_timeout_s: float = Field(
+        10.0, gt=0.0, le=600.0, description="a connection must activate a session within [s]"
+    )
+    max_pending_messages: int = Field(32, ge=1, le=10000, description="messages waiting per connection")
+    max_queued_bytes: int = Field(
+        1 << 20, ge=65536, le=64 << 20, description="bytes waiting per connection before it is no longer read"
+    )
 
 
 class DispatchConfig(Frozen):

@@ -7,7 +7,9 @@ namespace ``urn:oilpipe:controller``. Node ids are strings that follow the
 browse path (``ns=<idx>;s=Pipeline.Stations.NPS1.SpeedCommand``), so a SCADA
 configuration survives a restart. Analog values are ``AnalogItemType``
 variables with ``EURange`` and ``EngineeringUnits`` (UNECE codes, OPC UA
-Part 8); every object on a path is created on the way.
+Part 8); every object on a path is created on the way. The alarms'
+condition objects below ``Pipeline/Alarms`` are made by
+:mod:`controller.service.dispatch_events`.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ __all__ = [
     "Space",
     "pipeline_variables",
     "pipeline_methods",
-    "alarm_variables",
     "build_space",
     "unece_unit_id",
 ]
@@ -111,7 +112,7 @@ _INITIAL = {
 
 
 def pipeline_variables(plant: PlantConfig, ranges: dict[str, tuple[float, float]], cycle_s: float) -> list[VarSpec]:
-    """Every variable of ``Pipeline`` except the alarms' (see :func:`alarm_variables`)."""
+    """Every variable of ``Pipeline`` (the alarms are condition objects: ``dispatch_events``)."""
     lim = plant.limits
     D, B, S = ua.VariantType.Double, ua.VariantType.Boolean, ua.VariantType.String
     flow_range = ranges.get("flow_m3_s", (0.0, 2.0))
@@ -140,6 +141,12 @@ def pipeline_variables(plant: PlantConfig, ranges: dict[str, tuple[float, float]
         VarSpec("CycleOverruns", ua.VariantType.UInt64, "Cycles that missed their deadline"),
         VarSpec("LastCycleMs", D, "Compute time of the last cycle", "ms", (0.0, cycle_s * 1e3)),
         VarSpec("SolverStatus", S, "QP solver status of the MPC ('none' without an MPC in command)", initial="none"),
+        VarSpec("Lineup/Active", S, "Stations running as the controller plans them, e.g. NPS1+NPS2 or NPS1"),
+        VarSpec("Lineup/Advised", S, "Line-up that would hold the setpoint the running one cannot; empty if none "
+                "(apply it with ApplyLineup)"),
+        VarSpec("Lineup/Ranges", S, "Steady flow range of every line-up within every limit at the estimated "
+                "viscosity, m3/s"),
+        VarSpec("Lineup/Change", S, "The line-up change in progress; empty if none"),
     ]
     for k, st in enumerate(plant.pipeline.stations[:2]):
         p = f"Stations/{st.name}"
@@ -169,19 +176,6 @@ def pipeline_variables(plant: PlantConfig, ranges: dict[str, tuple[float, float]
     return v
 
 
-def alarm_variables(names: Iterable[str]) -> list[VarSpec]:
-    out: list[VarSpec] = []
-    for n in names:
-        p = f"Alarms/{n}"
-        out += [
-            VarSpec(f"{p}/Active", ua.VariantType.Boolean, f"{n}: condition active"),
-            VarSpec(f"{p}/Acked", ua.VariantType.Boolean, f"{n}: acknowledged", initial=True),
-            VarSpec(f"{p}/Severity", ua.VariantType.UInt16, f"{n}: severity of the last event (1-1000)"),
-            VarSpec(f"{p}/Message", ua.VariantType.String, f"{n}: message of the last event"),
-        ]
-    return out
-
-
 def pipeline_methods() -> list[MethodSpec]:
     S = ua.VariantType.String
     return [
@@ -189,6 +183,11 @@ def pipeline_methods() -> list[MethodSpec]:
         MethodSpec("Stop", "Controlled stop to Stopped"),
         MethodSpec("SetMode", "Change the operation mode",
                    inputs=(_arg("Mode", S, "Auto, Manual or Fallback"),)),
+        MethodSpec("ApplyLineup", "Change the running stations by a planned sequence: the advised line-up, "
+                   "or the stations named",
+                   inputs=(_arg("Stations", S, "empty for the advised line-up, or station names joined by '+' "
+                                               "or ',' (e.g. NPS1)"),),
+                   outputs=(_arg("Change", S, "the change started"),)),
         MethodSpec("AcknowledgeAll", "Acknowledge every unacknowledged alarm",
                    outputs=(_arg("Acknowledged", ua.VariantType.UInt32, "number of alarms acknowledged"),)),
     ]

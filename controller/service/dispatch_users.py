@@ -35,6 +35,7 @@ import secrets
 import sys
 import time
 import tomllib
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -153,12 +154,24 @@ class _Failures:
     locked_until: float = 0.0
 
 
+MAX_TRACKED_NAMES = 10000
+"""Failure records kept (known and made-up names alike); the oldest go first."""
+TRUSTED_ADDRESS_S = 86400.0
+"""An address a user signed in from within this long is exempt from that user name's lockout. [s]"""
+
+
 @dataclass
 class UserStore:
     """The users file, reloaded when it changes, with a lockout after repeated failures.
 
-    ``authenticate`` is called from the event loop during session activation;
-    a successful login is remembered (keyed by an HMAC under a per-process
+    A user name (known or not: a made-up name is counted like a real one)
+    with ``max_failures`` failed sign-ins within ``lockout_s`` is locked
+    for ``lockout_s``, except from the client addresses this user signed in
+    from within the last day (so an attacker guessing an operator's
+    password does not lock the operator's own station out). The password
+    check itself (:func:`verify_password`) is CPU work the dispatch server
+    runs off its loop; :meth:`authenticate` does it inline (tools, tests).
+    A successful login is remembered (keyed by an HMAC under a per-process
     key, never the password) so a reconnecting client does not pay the
     scrypt cost again.
     """
@@ -171,7 +184,8 @@ class UserStore:
     _loaded: bool = field(default=False, init=False)
     _key: bytes = field(default_factory=lambda: secrets.token_bytes(32), init=False, repr=False)
     _good: dict[str, bytes] = field(default_factory=dict, init=False, repr=False)
-    _failures: dict[str, _Failures] = field(default_factory=dict, init=False)
+    _failures: OrderedDict[str, _Failures] = field(default_factory=OrderedDict, init=False)
+    _trusted: dict[str, dict[str, float]] = field(default_factory=dict, init=False)
 
     def reload(self) -> None:
         try:
@@ -197,32 +211,80 @@ class UserStore:
         self.reload()
         return dict(self._users)
 
-    def authenticate(self, name: str, password: str) -> UserRecord | None:
-        """The user if name and password match and the user is not locked out; else None."""
-        self.reload()
-        now = time.monotonic()
+    # The steps of a sign-in (the dispatch server runs the hash between them, off its loop) ----------
+    def locked(self, name: str, address: str | None = None) -> float:
+        """Seconds the user name stays locked for this address (0: it may try)."""
         f = self._failures.get(name)
-        if f is not None and now < f.locked_until:
-            log.warning("login of %r refused: locked out for %.0f s more", name, f.locked_until - now)
-            return None
-        rec = self._users.get(name)
-        token = hmac.new(self._key, f"{name}\0{password}".encode(), hashlib.sha256).digest()
-        if rec is not None and hmac.compare_digest(self._good.get(name, b""), token):
+        if f is None:
+            return 0.0
+        left = f.locked_until - time.monotonic()
+        if left <= 0:
+            return 0.0
+        if address is not None and time.monotonic() - self._trusted.get(name, {}).get(address, -1e18) \
+                < TRUSTED_ADDRESS_S:
+            return 0.0
+        return left
+
+    def lookup(self, name: str) -> UserRecord | None:
+        self.reload()
+        return self._users.get(name)
+
+    def _token(self, name: str, password: str) -> bytes:
+        return hmac.new(self._key, f"{name}\0{password}".encode(), hashlib.sha256).digest()
+
+    def cached(self, name: str, password: str) -> UserRecord | None:
+        """The user when this very name and password signed in before (no hash needed)."""
+        rec = self.lookup(name)
+        if rec is not None and hmac.compare_digest(self._good.get(name, b""), self._token(name, password)):
             return rec
-        if rec is not None and verify_password(password, rec.password_hash):
-            self._good[name] = token
-            self._failures.pop(name, None)
-            return rec
-        if rec is None:
-            verify_password(password, _dummy_hash())  # same cost for unknown names: no user enumeration by timing
-        f = self._failures.setdefault(name, _Failures(first=now))
+        return None
+
+    def hash_of(self, name: str) -> str:
+        """The stored hash, or a dummy one for an unknown name (the same cost: no enumeration by timing)."""
+        rec = self.lookup(name)
+        return rec.password_hash if rec is not None else _dummy_hash()
+
+    def succeeded(self, name: str, password: str, address: str | None = None) -> None:
+        self._good[name] = self._token(name, password)
+        self._failures.pop(name, None)
+        if address is not None:
+            seen = self._trusted.setdefault(name, {})
+            seen[address] = time.monotonic()
+            if len(seen) > 64:
+                del seen[min(seen, key=seen.get)]
+
+    def failed(self, name: str) -> bool:
+        """Count a failure of this name; True when it locks the name out."""
+        now = time.monotonic()
+        f = self._failures.pop(name, None) or _Failures(first=now)
+        self._failures[name] = f
+        while len(self._failures) > MAX_TRACKED_NAMES:
+            self._failures.popitem(last=False)
         if now - f.first > max(self.lockout_s, 1.0):
             f.count, f.first = 0, now
         f.count += 1
         if f.count >= self.max_failures:
             f.locked_until = now + self.lockout_s
             f.count = 0
-            log.warning("user %r locked out for %.0f s after %d failed logins", name, self.lockout_s, self.max_failures)
+            log.warning("user %r locked out for %.0f s after %d failed logins", name, self.lockout_s,
+                        self.max_failures)
+            return True
+        return False
+
+    def authenticate(self, name: str, password: str, address: str | None = None) -> UserRecord | None:
+        """The user if name and password match and the user is not locked out; else None (hash inline)."""
+        left = self.locked(name, address)
+        if left > 0:
+            log.warning("login of %r refused: locked out for %.0f s more", name, left)
+            return None
+        rec = self.cached(name, password)
+        if rec is not None:
+            return rec
+        rec = self.lookup(name)
+        if verify_password(password, self.hash_of(name)) and rec is not None:
+            self.succeeded(name, password, address)
+            return rec
+        self.failed(name)
         return None
 
 

@@ -75,6 +75,10 @@ __all__ = [
     "read_cycles",
     "read_measurements",
     "read_events",
+    "historian_tags",
+    "iter_export_cycles",
+    "iter_export_events",
+    "historian_info",
 ]
 
 log = logging.getLogger("controller.service.historian")
@@ -721,3 +725,126 @@ def replay_study_record(
         image = result.input_image
     check = {"cycles": len(cycles), "measurement_mismatches": mismatches, "time_mismatches": time_mismatches}
     return rec, check
+
+
+# ---------------------------------------------------------------- reading: export and summary (oilpipe historian)
+
+EXPORT_CYCLE_COLUMNS = (
+    "run_id", "cycle", "t_s", "plant_time_s", "wall_time", "mode", "fallback_kind", "status", "qp_status",
+    "fallback_rung", "setpoint_m3_s", "speed_cmd_1", "speed_cmd_2", "run_1", "run_2", "wrote", "heartbeat",
+    "healthy", "link", "overrun", "start_lag_ms", "read_ms", "compute_ms", "core_ms", "write_ms", "publish_ms",
+    "record_ms", "flow_estimate_m3_s", "disturbance_estimate_m3_s", "a_hat",
+)
+"""The cycle columns of an export, in order (``diagnostics`` stays in the file: it is a JSON blob)."""
+EXPORT_EVENT_COLUMNS = ("id", "run_id", "cycle_id", "t_s", "wall_time", "kind", "source", "message", "user", "data")
+EXPORT_CHUNK = 2000
+
+
+def historian_tags(path: Path | str) -> list[str]:
+    """The measurement tags the file holds, sorted."""
+    with _connect_ro(path) as db:
+        return [r[0] for r in db.execute("SELECT DISTINCT tag FROM measurements ORDER BY tag")]
+
+
+def _window(time_column: str, wall_from: float | None, wall_to: float | None, t_from: float | None,
+            t_to: float | None, run_id: int | None) -> tuple[str, list]:
+    where, params = [], []
+    for col, lo, hi in (("wall_time", wall_from, wall_to), (time_column, t_from, t_to)):
+        if lo is not None:
+            where.append(f"{col} >= ?")
+            params.append(lo)
+        if hi is not None:
+            where.append(f"{col} < ?")
+            params.append(hi)
+    if run_id is not None:
+        where.append("run_id = ?")
+        params.append(run_id)
+    return (" WHERE " + " AND ".join(where)) if where else "", params
+
+
+def iter_export_cycles(path: Path | str, tags: list[str] | None = None, wall_from: float | None = None,
+                       wall_to: float | None = None, t_from: float | None = None, t_to: float | None = None,
+                       run_id: int | None = None):
+    """The cycles in a window, one dict a cycle: ``EXPORT_CYCLE_COLUMNS`` then, per tag, its value, quality
+    and verdict (``<tag>``, ``<tag>_quality``, ``<tag>_verdict``).
+
+    The window: wall time (UNIX seconds, ``[wall_from, wall_to)``), the controller's time ``t_s``
+    (``[t_from, t_to)``) and a run; any may be None. ``tags``: None for every tag in the file.
+    Reads in chunks of ``EXPORT_CHUNK`` cycles (a file of any size, read-only, while the service writes).
+    """
+    tags = historian_tags(path) if tags is None else list(tags)
+    where, params = _window("t_s", wall_from, wall_to, t_from, t_to, run_id)
+    cols = ", ".join(("id", *EXPORT_CYCLE_COLUMNS))
+    with _connect_ro(path) as db:
+        last_id = -1
+        while True:
+            cond = (where + " AND id > ?") if where else " WHERE id > ?"
+            rows = db.execute(f"SELECT {cols} FROM cycles{cond} ORDER BY id LIMIT {EXPORT_CHUNK}",
+                              [*params, last_id]).fetchall()
+            if not rows:
+                return
+            lo, hi = rows[0]["id"], rows[-1]["id"]
+            meas: dict[int, dict[str, tuple]] = {}
+            if tags:
+                marks = ",".join("?" * len(tags))
+                for m in db.execute(f"SELECT cycle_id, tag, value, quality, verdict FROM measurements "
+                                    f"WHERE cycle_id BETWEEN ? AND ? AND tag IN ({marks})", [lo, hi, *tags]):
+                    meas.setdefault(m[0], {})[m[1]] = (m[2], m[3], m[4])
+            for r in rows:
+                out = {c: r[c] for c in EXPORT_CYCLE_COLUMNS}
+                got = meas.get(r["id"], {})
+                for tag in tags:
+                    v, q, verdict = got.get(tag, (None, None, None))
+                    out[tag], out[f"{tag}_quality"], out[f"{tag}_verdict"] = v, q, verdict
+                yield out
+            last_id = hi
+
+
+def iter_export_events(path: Path | str, wall_from: float | None = None, wall_to: float | None = None,
+                       t_from: float | None = None, t_to: float | None = None, run_id: int | None = None,
+                       kinds: list[str] | None = None):
+    """The events in a window (as :func:`iter_export_cycles`), one dict an event, ``data`` as JSON text."""
+    where, params = _window("t_s", wall_from, wall_to, t_from, t_to, run_id)
+    if kinds:
+        where += (" AND " if where else " WHERE ") + f"kind IN ({','.join('?' * len(kinds))})"
+        params += list(kinds)
+    with _connect_ro(path) as db:
+        for r in db.execute(f"SELECT {', '.join(EXPORT_EVENT_COLUMNS)} FROM events{where} ORDER BY id", params):
+            yield dict(r)
+
+
+def historian_info(path: Path | str) -> dict[str, Any]:
+    """What a historian file holds: per run its start, cycles, time spans, missing cycles and gaps; row counts.
+
+    ``missing_cycles``: cycle numbers absent between a run's first and last row (rows never written);
+    ``gap_events``: the historian's own ``gap`` events (rows it dropped after a long write failure).
+    """
+    path = Path(path)
+    with _connect_ro(path) as db:
+        counts = {t: db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]
+                  for t in ("runs", "cycles", "measurements", "events")}
+        runs = []
+        for run in db.execute("SELECT * FROM runs ORDER BY run_id").fetchall():
+            rid = run["run_id"]
+            s = db.execute(
+                "SELECT COUNT(*) n, MIN(cycle) c0, MAX(cycle) c1, MIN(t_s) t0, MAX(t_s) t1, MIN(plant_time_s) p0, "
+                "MAX(plant_time_s) p1, MIN(wall_time) w0, MAX(wall_time) w1, SUM(healthy = 0) unhealthy, "
+                "SUM(overrun) overruns, SUM(mode = 'Fallback') fallback FROM cycles WHERE run_id = ?",
+                (rid,)).fetchone()
+            kinds = dict(db.execute("SELECT kind, COUNT(*) FROM events WHERE run_id = ? GROUP BY kind ORDER BY kind",
+                                    (rid,)).fetchall())
+            gaps = [json.loads(r[0] or "{}") for r in
+                    db.execute("SELECT data FROM events WHERE run_id = ? AND kind = 'gap' ORDER BY id", (rid,))]
+            expected = (s["c1"] - s["c0"] + 1) if s["n"] else 0
+            runs.append({
+                "run_id": rid, "started_wall": run["started_wall"], "pid": run["pid"], "io": run["io"],
+                "lockstep": bool(run["lockstep"]), "controller": run["controller"], "cycles": s["n"],
+                "first_cycle": s["c0"], "last_cycle": s["c1"], "missing_cycles": expected - s["n"],
+                "t_s": [s["t0"], s["t1"]], "plant_time_s": [s["p0"], s["p1"]], "wall_time": [s["w0"], s["w1"]],
+                "unhealthy_cycles": s["unhealthy"] or 0, "overruns": s["overruns"] or 0,
+                "fallback_cycles": s["fallback"] or 0, "events": kinds,
+                "gap_events": [{k: g.get(k) for k in ("first_cycle", "last_cycle", "first_t_s", "last_t_s", "cycles")}
+                               for g in gaps],
+            })
+        tags = [r[0] for r in db.execute("SELECT DISTINCT tag FROM measurements ORDER BY tag")]
+    return {"path": str(path), "size_bytes": path.stat().st_size, "rows": counts, "tags": tags, "runs": runs}

@@ -10,24 +10,28 @@
    station states and the heartbeat counter from the plant's tags, restore
    the saved estimator/identifier state when it is recent, and start in the
    mode the plant and the saved state call for, without a bump;
-3. start the optional dispatch OPC UA server (``controller.service.dispatch``,
-   when the module exists and the config enables it) on the handle;
+3. start the dispatch process (:mod:`controller.service.dispatch_supervisor`)
+   at once: the telemetry HTTP server and, when ``[dispatch] enabled``, the
+   operators' OPC UA server, in an OS process of their own joined to this
+   one by a bounded channel; after the take-over it gets the operator desk
+   (:mod:`controller.service.dispatch_desk`), which answers its commands;
 4. run the cycle (:mod:`controller.service.cycle`) on the monotonic
-   deadline tick, or in lockstep with the plant's step handshake;
+   deadline tick, or in lockstep with the plant's step handshake; the
+   dispatch process is watched and restarted, the cycle never waits for it;
 5. on SIGTERM/SIGINT (or at the end of a scenario, or after
-   ``cycle.max_cycles``) finish the cycle in flight, save the state, close.
+   ``cycle.max_cycles``) finish the cycle in flight, save the state, stop
+   the dispatch process, close.
 
 ``python -m controller.service.main --config config/service.toml`` is the
 same command. The first line on stdout is a JSON ``ready`` record with the
-bound metrics port; logs go to stderr (JSON lines by default).
+bound metrics port and the dispatch process's pid; logs of both processes
+go to stderr (JSON lines by default).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import importlib
-import importlib.util
 import json
 import logging
 import os
@@ -41,43 +45,23 @@ from controller.core import ControlCore
 from controller.modes import Mode
 from controller.service.config import ServiceConfig, load_service_config
 from controller.service.cycle import ControlCycle, DeadlineTicker, OperatorScript, PlantView
+from controller.service.dispatch_config import load_dispatch_config
+from controller.service.dispatch_desk import OperatorDesk
+from controller.service.dispatch_supervisor import DispatchSupervisor
 from controller.service.handle import AuditRecord, ControllerHandle
 from controller.service.historian import Event, Historian, HistorianFileError
 from controller.service.persist import capture_state, load_state, restore_operating, save_state
 from controller.service.tagio import TagInterface
-from controller.service.telemetry import ServiceMetrics, TelemetryServer, configure_logging
+from controller.service.telemetry import ServiceMetrics, configure_logging
 from controller.settings import load_controller_settings
-from oilpipe.config import ConfigError, PlantConfig, load_plant_config
+from oilpipe.config import ConfigError, load_plant_config
 from oilpipe.scenarios import load_scenario
 from oilpipe.tagcodec import TagCodec
 from oilpipe.tags import load_tag_table
 
-__all__ = ["ControllerService", "load_dispatch", "add_arguments", "run", "main"]
+__all__ = ["ControllerService", "add_arguments", "run", "main"]
 
 log = logging.getLogger("controller.service")
-
-
-def load_dispatch(handle: ControllerHandle, plant: PlantConfig, config: ServiceConfig) -> Any | None:
-    """The operators' OPC UA server on ``handle``, when ``controller.service.dispatch`` exists and is enabled.
-
-    Built as ``DispatchServer(handle, plant, dispatch_config)`` with the
-    dispatch server's own config (``dispatch.config``, its endpoint replaced
-    by ``dispatch.endpoint`` when given). The object has ``async start()``,
-    ``async publish(result)``, ``async stop()`` and optionally
-    ``set_plant_link(ok)`` and ``set_historian_fault(message)``.
-    """
-    if not config.dispatch.enabled:
-        return None
-    if importlib.util.find_spec("controller.service.dispatch") is None:
-        log.warning("dispatch enabled in the config, but controller.service.dispatch is not installed")
-        return None
-    module = importlib.import_module("controller.service.dispatch")
-    from controller.service.dispatch_config import load_dispatch_config
-
-    dcfg = load_dispatch_config(config.dispatch.config)
-    if config.dispatch.endpoint is not None:
-        dcfg = dcfg.model_validate(dcfg.model_dump() | {"endpoint": config.dispatch.endpoint})
-    return module.DispatchServer(handle, plant, dcfg)
 
 
 class ControllerService:
@@ -111,17 +95,32 @@ class ControllerService:
         hcfg = config.historian
         self.historian = Historian(hcfg.path, hcfg.synchronous, hcfg.on_bad_file, hcfg.backlog_rows,
                                    hcfg.quick_check_max_s, config.cycle.record_budget_s) if hcfg.enabled else None
-        self.telemetry: TelemetryServer | None = None
-        if config.telemetry.port is not None:
-            live_s = max(config.cycle.period_s * config.telemetry.live_after_cycles,
-                         config.plant.step_timeout_s * 2 if config.cycle.lockstep else 0.0)
-            self.telemetry = TelemetryServer(self.metrics, lambda: live_s, config.telemetry.host,
-                                             config.telemetry.port)
-        self.dispatch: Any | None = None
+        # The dispatch server's own config: the desk here judges its commands and alarms.
+        self.dispatch_config = None
+        if config.dispatch.enabled:
+            self.dispatch_config = load_dispatch_config(config.dispatch.config)
+            if config.dispatch.endpoint is not None:
+                self.dispatch_config = self.dispatch_config.model_validate(
+                    self.dispatch_config.model_dump() | {"endpoint": config.dispatch.endpoint})
+        live_s = max(config.cycle.period_s * config.telemetry.live_after_cycles,
+                     config.plant.step_timeout_s * 2 if config.cycle.lockstep else 0.0)
+        self.supervisor = DispatchSupervisor(config, self.metrics, live_s, self.core.operating_name,
+                                             self._event, self._on_audit, self._alarm)
+        if self.dispatch_config is not None:
+            from urllib.parse import urlparse
+
+            self.supervisor.endpoint_port_zero = urlparse(self.dispatch_config.endpoint).port == 0
         self.cycle: ControlCycle | None = None
+        # The operators' desk exists from the start, so the dispatch process builds its server while the
+        # service waits for the plant; it takes commands only after the take-over (desk.ready).
+        from controller.service.dispatch_config import DispatchConfig
+
+        self.desk = OperatorDesk(self.core, self.handle, self.plant_config, self.dispatch_config or DispatchConfig(),
+                                 lambda: self.cycle.model_time() if self.cycle is not None else 0.0, self._event)
+        self.desk.ready = False
+        self.supervisor.attach(self.desk)
         self.stop_requested = asyncio.Event()
         self._unsubscribe_audit = self.handle.add_audit_listener(self._on_audit)
-        self._unsubscribe_dispatch_audit = None
 
     def _driver(self):
         cfg = self.config
@@ -144,6 +143,25 @@ class ControllerService:
 
         return OpcuaDriver(self.codec, cfg.plant.opcua_endpoint or self.table.opcua.endpoint, cfg.plant.timeout_s)
 
+    # ---------------------------------------------------------------- events of the dispatch side
+    def _event(self, ev: Event) -> None:
+        """An event raised between cycles: with the next cycle, or at once before the first one."""
+        if self.cycle is not None:
+            self.cycle.add_event(ev)
+        elif self.historian is not None and self.historian.run_id is not None:
+            self.historian.event_now(ev)
+
+    def _alarm(self, key: str, active: bool, message: str) -> None:
+        """The service alarm ``key`` (the dispatch process's health): logged and recorded."""
+        if self.cycle is not None:
+            self.cycle._alarm(key, active, message, self.cycle._t_last, self.cycle._pending_events)
+            if active:
+                self.cycle._alarms[key] = message
+        else:
+            (log.warning if active else log.info)("alarm%s: %s", "" if active else " cleared", message,
+                                                  extra={"alarm": key})
+            self._event(Event("alarm" if active else "alarm_cleared", message, None, data={"alarm": key}))
+
     # ---------------------------------------------------------------- operator audit -> event log
     def _on_audit(self, rec: AuditRecord) -> None:
         ev = Event("operator_write", f"{rec.action} = {rec.value} {'accepted' if rec.accepted else 'refused'}",
@@ -163,9 +181,11 @@ class ControllerService:
                 "io": cfg.io, "lockstep": cfg.cycle.lockstep, "controller": self.core.operating_name,
                 "config": cfg.model_dump(mode="json")})
             info["historian"] = str(cfg.historian.path)
-        if self.telemetry is not None:
-            host, port = await self.telemetry.start()
-            info["metrics"] = {"host": host, "port": port}
+        telemetry = await self.supervisor.start()  # OSError when its telemetry port cannot be bound
+        if telemetry is not None:
+            info["metrics"] = {"host": telemetry["host"], "port": telemetry["port"]}
+        if self.supervisor.pid is not None:
+            info["dispatch_pid"] = self.supervisor.pid
         return info
 
     async def wait_for_plant(self) -> bool:
@@ -174,6 +194,7 @@ class ControllerService:
             if await self.tagio.refresh():
                 return True
             self.metrics.last_cycle_end = time.monotonic()  # alive, only waiting
+            self.supervisor.send_idle()
             delay = max(self.tagio.seconds_to_next_attempt(), 0.05)
             try:
                 await asyncio.wait_for(self.stop_requested.wait(), timeout=delay)
@@ -224,32 +245,12 @@ class ControllerService:
         script = OperatorScript(self.scenario, view.plant_time_s if cfg.cycle.lockstep else 0.0,
                                 [s.name for s in self.plant_config.pipeline.stations]) if self.scenario else None
         self.cycle = ControlCycle(core, self.handle, self.tagio, cfg, self.metrics, self.historian, script,
-                                  self.dispatch, heartbeat=heartbeat)
+                                  self.supervisor, heartbeat=heartbeat)
         self.cycle._resync = False  # the take-over just set the core from the plant
         self.cycle._link_was_up = True
         for e in events:
             self.cycle.add_event(e)
-
-    async def start_dispatch(self) -> None:
-        """Start the operators' server; if it cannot start, control goes on without it (alarm logged)."""
-        try:
-            dispatch = load_dispatch(self.handle, self.plant_config, self.config)
-            if dispatch is None:
-                return
-            await dispatch.start()
-        except Exception as exc:  # the operators' server must never keep the plant uncontrolled
-            log.exception("dispatch server did not start; the controller runs without it")
-            if self.cycle is not None:
-                self.cycle.add_event(Event("alarm", f"dispatch server did not start: {exc}", None,
-                                           data={"alarm": "dispatch"}))
-            return
-        self.dispatch = dispatch
-        add = getattr(dispatch, "add_audit_listener", None)
-        if callable(add):  # its own refusals (role, rate) reach the event log too
-            self._unsubscribe_dispatch_audit = add(self._on_audit)
-        if self.cycle is not None:
-            self.cycle.dispatch = dispatch
-        log.info("dispatch server started")
+        self.desk.ready = True  # operator commands are taken from now on
 
     def _finished(self) -> bool:
         cfg = self.config
@@ -298,21 +299,16 @@ class ControllerService:
             except Exception as exc:  # disk full, directory gone: the restart is then cold or from an older state
                 log.error("could not save the warm-restart state to %s at shutdown: %s", cfg.state.path,
                           exc.strerror if isinstance(exc, OSError) and exc.strerror else exc)
-        if self.dispatch is not None:
-            try:
-                await self.dispatch.stop()
-            except Exception:
-                log.exception("dispatch server stop failed")
+        try:
+            await self.supervisor.stop()
+        except Exception:
+            log.exception("dispatch process stop failed")
         if self.cycle is not None:
             await self.cycle.close()
         await self.tagio.close()
-        if self.telemetry is not None:
-            await self.telemetry.stop()
         if self.historian is not None:
             await self.historian.close()
         self._unsubscribe_audit()
-        if self._unsubscribe_dispatch_audit is not None:
-            self._unsubscribe_dispatch_audit()
 
     async def serve(self) -> int:
         loop = asyncio.get_running_loop()
@@ -327,8 +323,10 @@ class ControllerService:
         print(json.dumps(info), flush=True)
         try:
             if await self.wait_for_plant():
+                # The operators' server is built while the service waits for the plant; the first cycle waits
+                # for it (bounded, at start only) so it is there from the first cycle, as it always was.
+                await self.supervisor.wait_server(self.config.dispatch.start_timeout_s)
                 await self.take_over()
-                await self.start_dispatch()
                 await self.run_cycles()
         finally:
             await self.close()

@@ -14,5 +14,5 @@ spec:
       port: 4840
       targetPort: opcua
     - name: http
-      port: 9100
+      port: 9108
       targetPort: http

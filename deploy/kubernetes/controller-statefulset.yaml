@@ -22,8 +22,10 @@ spec:
         app.kubernetes.io/component: controller
       annotations:
         prometheus.io/scrape: "true"
-        prometheus.io/port: "9100"
+        prometheus.io/port: "9108"
     spec:
+      automountServiceAccountToken: false   # the controller never talks to the Kubernetes API
+      enableServiceLinks: false
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -34,6 +36,9 @@ spec:
       terminationGracePeriodSeconds: 15
       containers:
         - name: controller
+          # Built from this repository's Dockerfile (no registry image): a tag, since a digest exists only
+          # once the image is pushed. Pushed to your registry, refer to it by digest:
+          #   image: registry.example/oilpipe@sha256:...   (kustomize edit set image oilpipe=...@sha256:...)
           image: oilpipe:0.1.0
           imagePullPolicy: IfNotPresent
           args: ["controller", "--config", "/etc/oilpipe/service.toml"]
@@ -44,7 +49,15 @@ spec:
             - name: opcua
               containerPort: 4840
             - name: http
-              containerPort: 9100
+              containerPort: 9108
+          # Start-up (configs, historian check, warm restart, the first plant contact): up to 60 s;
+          # liveness and readiness begin after it.
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 2
+            failureThreshold: 30
           readinessProbe:
             httpGet:
               path: /readyz
@@ -55,7 +68,6 @@ spec:
             httpGet:
               path: /healthz
               port: http
-            initialDelaySeconds: 20
             periodSeconds: 10
             failureThreshold: 3
           resources:
@@ -74,9 +86,6 @@ spec:
             - name: config
               mountPath: /etc/oilpipe
               readOnly: true
-            - name: scenarios
-              mountPath: /etc/oilpipe/scenarios
-              readOnly: true
             - name: secrets
               mountPath: /var/lib/oilpipe/pki
               readOnly: true
@@ -88,9 +97,24 @@ spec:
         - name: config
           configMap:
             name: oilpipe-config
-        - name: scenarios
-          configMap:
-            name: oilpipe-scenarios
+            # every key: the config files at /etc/oilpipe, the scenarios under /etc/oilpipe/scenarios
+            items:
+              - {key: pipeline.toml, path: pipeline.toml}
+              - {key: controller.toml, path: controller.toml}
+              - {key: controller-moc.toml, path: controller-moc.toml}
+              - {key: tags.toml, path: tags.toml}
+              - {key: plc.toml, path: plc.toml}
+              - {key: dispatch.toml, path: dispatch.toml}
+              - {key: service.toml, path: service.toml}
+              - {key: dispatch.container.toml, path: dispatch.container.toml}
+              - {key: paper.toml, path: scenarios/paper.toml}
+              - {key: paper-moc.toml, path: scenarios/paper-moc.toml}
+              - {key: shutdown.toml, path: scenarios/shutdown.toml}
+              - {key: setpoint-steps.toml, path: scenarios/setpoint-steps.toml}
+              - {key: setpoint-high.toml, path: scenarios/setpoint-high.toml}
+              - {key: setpoint-unreachable.toml, path: scenarios/setpoint-unreachable.toml}
+              - {key: pump-trip.toml, path: scenarios/pump-trip.toml}
+              - {key: emergency-shutdown.toml, path: scenarios/emergency-shutdown.toml}
         - name: secrets
           secret:
             secretName: oilpipe-secrets

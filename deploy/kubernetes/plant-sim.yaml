@@ -19,6 +19,8 @@ spec:
         app.kubernetes.io/name: oilpipe
         app.kubernetes.io/component: plant
     spec:
+      automountServiceAccountToken: false
+      enableServiceLinks: false
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -27,20 +29,26 @@ spec:
           type: RuntimeDefault
       containers:
         - name: plant
-          image: oilpipe:0.1.0
+          image: oilpipe:0.1.0   # locally built, see controller-statefulset.yaml
           imagePullPolicy: IfNotPresent
-          # The station PLCs accept writes only from their allowed writers (reads are open). The controller
-          # pod's address is not fixed: allow the cluster's pod network CIDR (kubeadm/flannel default
-          # 10.244.0.0/16; set your cluster's --cluster-cidr). If the CNI masquerades pod traffic through a
-          # Service, the plant sees node addresses: allow those instead.
+          # Who reaches the Modbus port is the NetworkPolicy's job (networkpolicy.yaml: the controller pods
+          # only). The station PLCs also accept writes only from their allowed writers (reads are open);
+          # a pod's address is not fixed, so the allowed writers are the pod network: 10.0.0.0/8 holds the
+          # common defaults (kubeadm/flannel 10.244.0.0/16, podman 10.88.0.0/16); narrow it to your
+          # cluster's --cluster-cidr. If the CNI masquerades pod traffic, allow the node addresses instead.
           args: ["plant", "--host", "0.0.0.0", "--port", "5020", "--scenario", "paper", "--time-scale", "1",
-                 "--allow-writer", "10.244.0.0/16"]
+                 "--allow-writer", "10.0.0.0/8"]
           env:
             - name: OILPIPE_CONFIG_DIR
               value: /etc/oilpipe
           ports:
             - name: modbus
               containerPort: 5020
+          startupProbe:
+            tcpSocket:
+              port: modbus
+            periodSeconds: 2
+            failureThreshold: 30
           readinessProbe:
             tcpSocket:
               port: modbus
@@ -48,7 +56,6 @@ spec:
           livenessProbe:
             tcpSocket:
               port: modbus
-            initialDelaySeconds: 10
             periodSeconds: 10
           resources:
             requests:
@@ -66,18 +73,30 @@ spec:
             - name: config
               mountPath: /etc/oilpipe
               readOnly: true
-            - name: scenarios
-              mountPath: /etc/oilpipe/scenarios
-              readOnly: true
             - name: tmp
               mountPath: /tmp
       volumes:
         - name: config
           configMap:
             name: oilpipe-config
-        - name: scenarios
-          configMap:
-            name: oilpipe-scenarios
+            # every key: the config files at /etc/oilpipe, the scenarios under /etc/oilpipe/scenarios
+            items:
+              - {key: pipeline.toml, path: pipeline.toml}
+              - {key: controller.toml, path: controller.toml}
+              - {key: controller-moc.toml, path: controller-moc.toml}
+              - {key: tags.toml, path: tags.toml}
+              - {key: plc.toml, path: plc.toml}
+              - {key: dispatch.toml, path: dispatch.toml}
+              - {key: service.toml, path: service.toml}
+              - {key: dispatch.container.toml, path: dispatch.container.toml}
+              - {key: paper.toml, path: scenarios/paper.toml}
+              - {key: paper-moc.toml, path: scenarios/paper-moc.toml}
+              - {key: shutdown.toml, path: scenarios/shutdown.toml}
+              - {key: setpoint-steps.toml, path: scenarios/setpoint-steps.toml}
+              - {key: setpoint-high.toml, path: scenarios/setpoint-high.toml}
+              - {key: setpoint-unreachable.toml, path: scenarios/setpoint-unreachable.toml}
+              - {key: pump-trip.toml, path: scenarios/pump-trip.toml}
+              - {key: emergency-shutdown.toml, path: scenarios/emergency-shutdown.toml}
         - name: tmp
           emptyDir: {}
 ---

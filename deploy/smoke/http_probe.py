@@ -1,6 +1,6 @@
 """Smoke probe: GET paths of the controller's metrics/health server and report them.
 
-    python http_probe.py http://127.0.0.1:9100 /health /readyz ?/ready ?/metrics
+    python http_probe.py http://127.0.0.1:9108 /health /readyz ?/ready ?/metrics
 
 A plain path must answer 200 (retried for up to 30 s: readiness needs the plant link and a
 few cycles); a path with a leading '?' is only reported. One line per path; exit 1 when a

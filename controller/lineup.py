@@ -1,0 +1,319 @@
+"""Station line-ups: which stations run, and the steady flows each line-up can hold within every limit.
+
+A line-up is a set of running stations; the others pass the flow through
+their bypass check valves (no rise). At a steady flow Q and viscosity nu
+the rises must sum to the friction over the line plus the static back
+pressure, and every pressure is affine in the rises:
+
+    P(x) = P_in + sum_{k upstream of x} r_k - G(Q, nu) x - rho g (z(x) - z_0),
+
+with G the friction gradient. A flow is feasible for a line-up when some
+rises, each within its station's speed range, keep every running
+station's discharge below P_max, its rise below dP max and its suction
+above its minimum (with a margin), and the line within [P_min, P_max] on
+the route. One running station has a single rise (the check is vectorised
+over the flow grid); several are a linear program in the rises (HiGHS,
+``scipy.optimize.linprog``) whose optimum is the split with the largest
+margin to its nearest limit, which is also the split the line-up map
+hands the PID.
+
+Computed per viscosity and cached (the viscosity is rounded to 1 %):
+changes of line-up are rare and decided outside the fast path.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import linprog
+
+from oilpipe.config import G_M_S2, PlantConfig
+from oilpipe.hydraulics.friction import friction_gradient_array_pa_m
+from oilpipe.hydraulics.line import Line
+from oilpipe.hydraulics.pump import speed_for_pressure_rise
+from oilpipe.hydraulics.steady import steady_flow
+
+__all__ = ["Lineup", "LineupRange", "LineupAnalysis", "LineupMap", "lineup_name"]
+
+BAR = 1e5
+_SHARED: dict[tuple, dict] = {}
+VISCOSITY_BUCKET = 1.05
+"""Feasible ranges are computed once per 5 % of viscosity."""
+Lineup = tuple[int, ...]
+"""Indices of the running stations, ascending."""
+
+
+def lineup_name(names: Sequence[str], lineup: Lineup) -> str:
+    """``NPS1+NPS2``, ``NPS1``; ``none`` for the empty line-up."""
+    return "+".join(names[k] for k in lineup) or "none"
+
+
+@dataclass(frozen=True)
+class LineupRange:
+    """The steady flows a line-up holds within every limit at one viscosity."""
+
+    lineup: Lineup
+    name: str
+    flow_min_m3_s: float
+    flow_max_m3_s: float
+
+    def contains(self, flow_m3_s: float, tol: float = 1e-9) -> bool:
+        return self.flow_min_m3_s - tol <= flow_m3_s <= self.flow_max_m3_s + tol
+
+    def clip(self, flow_m3_s: float) -> float:
+        return min(max(flow_m3_s, self.flow_min_m3_s), self.flow_max_m3_s)
+
+
+class LineupAnalysis:
+    """Feasible steady flow ranges and operating points of every line-up of a line. Pure."""
+
+    def __init__(self, plant: PlantConfig, suction_margin_bar: float = 0.5, pressure_margin_bar: float = 0.3,
+                 flow_step_m3_s: float = 0.005):
+        self.plant = plant
+        self.line = Line.from_config(plant)
+        p = plant.pipeline
+        lim = plant.limits
+        self.names = [s.name for s in p.stations]
+        self.n = len(p.stations)
+        self._rho_g = p.density_kg_m3 * G_M_S2
+        self._x = self.line.x_m
+        self._dz = self.line.rho_g * (self.line.z_m - self.line.z_m[0]) / BAR
+        self._p_in = p.inlet_pressure_bar
+        self._static = self.line.static_back_pressure_pa / BAR
+        self._length = p.length_m
+        self._station_x = np.array([s.position_km * 1e3 for s in p.stations])
+        self._idx = np.array(self.line.station_index)
+        self._mask = np.asarray(self.line.p_min_mask, dtype=bool)
+        self._p_max = lim.pressure_max_bar - pressure_margin_bar
+        self._dp_max = lim.station_dp_max_mpa * 10.0 - pressure_margin_bar
+        self._p_min = lim.line_pressure_min_bar
+        self._s_min = [None if s.suction_pressure_min_bar is None else s.suction_pressure_min_bar + suction_margin_bar
+                       for s in p.stations]
+        self._curves = [s.pump for s in p.stations]
+        self._n_min = np.array([s.speed_min for s in p.stations])
+        self._n_max = np.array([s.speed_max for s in p.stations])
+        self.flow_step = flow_step_m3_s
+        q_cap = max(math.sqrt(c.a0_m / c.a1_s2_m5) * n if c.a1_s2_m5 > 0 else 5.0
+                    for c, n in zip(self._curves, self._n_max, strict=True))
+        self._q_grid = np.arange(flow_step_m3_s, min(q_cap, 5.0), flow_step_m3_s)
+        # upstream[i, k]: station k's rise counts at node i (its discharge side and beyond).
+        self._upstream = (self._station_x[None, :] <= self._x[:, None] + 1e-6).astype(float)
+        # Shared by every analysis of the same line and margins in this process: a campaign's runs (and a
+        # controller's restarts) compute each line-up's range at a viscosity once.
+        key = (plant.model_dump_json(), float(suction_margin_bar), float(pressure_margin_bar), float(flow_step_m3_s))
+        shared = _SHARED.setdefault(key, {"ranges": {}, "maps": {}})
+        self._cache: dict[tuple[Lineup, float], LineupRange | None] = shared["ranges"]
+        self.range_cache = self._cache
+        self.map_cache: dict[tuple[Lineup, int, int], tuple[NDArray, NDArray]] = shared["maps"]
+
+    def lineups(self) -> list[Lineup]:
+        """Every non-empty line-up, the full one first, then by size."""
+        out = []
+        for size in range(self.n, 0, -1):
+            out += list(itertools.combinations(range(self.n), size))
+        return out
+
+    def _friction_bar_m(self, q: NDArray, nu: float) -> NDArray:
+        p = self.plant.pipeline
+        return friction_gradient_array_pa_m(q, nu, p.diameter_m, p.roughness_m, p.density_kg_m3) / BAR
+
+    def _rise_bounds_bar(self, k: int, q: float) -> tuple[float, float]:
+        c = self._curves[k]
+        lo = max(c.a0_m * self._n_min[k] ** 2 - c.a1_s2_m5 * q * q, 0.0) * self._rho_g / BAR
+        hi = max(c.a0_m * self._n_max[k] ** 2 - c.a1_s2_m5 * q * q, 0.0) * self._rho_g / BAR
+        return lo, hi
+
+    # ---------------------------------------------------------------- one flow
+    def point(self, lineup: Lineup, flow_m3_s: float, viscosity_m2_s: float) -> tuple[float, ...] | None:
+        """Speeds of every station (0 off the line-up) holding ``flow_m3_s`` with the largest margin; None if
+        no split holds every limit."""
+        res = self._solve(lineup, flow_m3_s, viscosity_m2_s)
+        return None if res is None else res[1]
+
+    def _solve(self, lineup: Lineup, q: float, nu: float) -> tuple[float, tuple[float, ...]] | None:
+        """(margin [bar], speeds) of the max-min-margin split at flow q, or None if infeasible."""
+        if not lineup or q <= 0.0:
+            return None
+        g = float(self._friction_bar_m(np.array([q]), nu)[0])
+        total = g * self._length + self._static
+        m = len(lineup)
+        # Variables [r_k for k in lineup] + [t]; maximise t: every limit holds with margin t (bar).
+        A, b = [], []
+        base = self._p_in - g * self._x - self._dz  # pressure at each node without any rise
+        up = self._upstream[:, list(lineup)]
+        for j, k in enumerate(lineup):
+            i = self._idx[k]
+            row = np.zeros(m + 1)
+            row[: m] = up[i]
+            row[-1] = 1.0
+            A.append(row)
+            b.append(self._p_max - base[i])  # discharge of k <= P_max
+            row = np.zeros(m + 1)
+            row[j], row[-1] = 1.0, 1.0
+            A.append(row)
+            b.append(self._dp_max)  # rise of k <= dP max
+            if self._s_min[k] is not None and k > 0:
+                row = np.zeros(m + 1)
+                row[: m] = -(up[i] - np.eye(m)[j])  # suction of k = discharge of k - r_k
+                row[-1] = 1.0
+                A.append(row)
+                b.append(base[i] - self._s_min[k])
+        ones = np.ones((len(self._x), 1))
+        A.extend(np.hstack([-up[self._mask], ones[self._mask]]))  # line >= P_min on the route
+        b.extend(base[self._mask] - self._p_min)
+        A.extend(np.hstack([up, ones]))  # line <= P_max everywhere
+        b.extend(self._p_max - base)
+        bounds = [self._rise_bounds_bar(k, q) for k in lineup] + [(None, 50.0)]
+        c = np.zeros(m + 1)
+        c[-1] = -1.0
+        a_eq = np.zeros((1, m + 1))
+        a_eq[0, :m] = 1.0
+        try:
+            res = linprog(c, A_ub=np.array(A), b_ub=np.array(b), A_eq=a_eq, b_eq=[total], bounds=bounds,
+                          method="highs")
+        except ValueError:
+            return None
+        if not res.success or res.x[-1] < 0.0:
+            return None
+        speeds = [0.0] * self.n
+        rho = self.plant.pipeline.density_kg_m3
+        for j, k in enumerate(lineup):
+            speeds[k] = min(max(speed_for_pressure_rise(res.x[j] * BAR, q, self._curves[k], rho),
+                                float(self._n_min[k])), float(self._n_max[k]))
+        return float(res.x[-1]), tuple(speeds)
+
+    # ---------------------------------------------------------------- the range
+    @staticmethod
+    def bucket(viscosity_m2_s: float) -> int:
+        """The 5 % viscosity bucket the ranges and maps are computed for."""
+        return round(math.log(viscosity_m2_s) / math.log(VISCOSITY_BUCKET))
+
+    def feasible_range(self, lineup: Lineup, viscosity_m2_s: float) -> LineupRange | None:
+        """The interval of steady flows the line-up holds within every limit, or None.
+
+        Cached per 5 % of viscosity (computed at the bucket's centre): 5 % of
+        viscosity moves a range's ends by well under 1 %, and a line-up
+        decision needs no finer.
+        """
+        bucket = self.bucket(viscosity_m2_s)
+        key = (tuple(lineup), bucket)
+        if key not in self._cache:
+            self._cache[key] = self._range(tuple(lineup), VISCOSITY_BUCKET**bucket)
+        return self._cache[key]
+
+    def cached_ranges(self, viscosity_m2_s: float) -> dict[Lineup, LineupRange | None] | None:
+        """Every line-up's range at this viscosity if all are computed already, else None (computes nothing)."""
+        bucket = self.bucket(viscosity_m2_s)
+        keys = [(lu, bucket) for lu in self.lineups()]
+        if not all(k in self._cache for k in keys):
+            return None
+        return {k[0]: self._cache[k] for k in keys}
+
+    def ranges(self, viscosity_m2_s: float) -> dict[Lineup, LineupRange | None]:
+        return {lu: self.feasible_range(lu, viscosity_m2_s) for lu in self.lineups()}
+
+    def _range(self, lineup: Lineup, nu: float) -> LineupRange | None:
+        q = self._q_grid
+        if len(lineup) == 1:
+            ok = self._single_feasible(lineup[0], q, nu)
+
+            def feasible(x: float) -> bool:
+                return bool(self._single_feasible(lineup[0], np.array([x]), nu)[0])
+        else:
+            # The LP is the costly part: a coarse scan (every 10th grid flow) finds the feasible run, and
+            # bisection finds its ends.
+            coarse = q[::10]
+            ok_c = np.array([self._solve(lineup, float(x), nu) is not None for x in coarse])
+            ok = np.zeros(len(q), dtype=bool)
+            for i in np.flatnonzero(ok_c):
+                ok[i * 10] = True
+
+            def feasible(x: float) -> bool:
+                return self._solve(lineup, x, nu) is not None
+        idx = np.flatnonzero(ok)
+        if len(idx) == 0:
+            return None
+        # The longest run of feasible flows, its ends refined by bisection.
+        gaps = np.flatnonzero(np.diff(idx) > (1 if len(lineup) == 1 else 10)) + 1
+        run = max(np.split(idx, gaps), key=len)
+        step = 1 if len(lineup) == 1 else 10
+        first, last = run[0], run[-1]
+        lo = q[first] if first - step < 0 else _edge(feasible, q[first - step], q[first])
+        hi = q[last] if last + step >= len(q) else _edge(feasible, q[last + step], q[last])
+        return LineupRange(lineup, lineup_name(self.names, lineup), float(lo), float(hi))
+
+    def _single_feasible(self, k: int, q: NDArray, nu: float) -> NDArray[np.bool_]:
+        """One running station: its rise is the whole balance; every limit checked on the flow grid."""
+        g = self._friction_bar_m(q, nu)
+        rise = g * self._length + self._static
+        c = self._curves[k]
+        head = rise * BAR / self._rho_g + c.a1_s2_m5 * q * q
+        n = np.sqrt(np.maximum(head, 0.0) / c.a0_m)
+        ok = (n >= self._n_min[k] - 1e-12) & (n <= self._n_max[k] + 1e-12) & (rise <= self._dp_max) & (rise > 0)
+        up = self._upstream[:, k]
+        p = self._p_in - np.outer(self._x, g) - self._dz[:, None] + np.outer(up, rise)  # nodes x flows
+        ok &= np.all(p <= self._p_max + 1e-12, axis=0)
+        if np.any(self._mask):
+            ok &= np.all(p[self._mask] >= self._p_min - 1e-12, axis=0)
+        if self._s_min[k] is not None and k > 0:
+            ok &= p[self._idx[k]] - rise >= self._s_min[k] - 1e-12
+        return ok
+
+
+def _edge(feasible, out: float, inside: float, tol: float = 1e-5) -> float:
+    """The boundary between an infeasible and a feasible flow, by bisection (returns a feasible flow)."""
+    for _ in range(40):
+        if abs(inside - out) < tol:
+            break
+        mid = 0.5 * (inside + out)
+        if feasible(mid):
+            inside = mid
+        else:
+            out = mid
+    return inside
+
+
+class LineupMap:
+    """Flow demand -> speeds on one line-up at one viscosity: the PID's map once the line-up has changed.
+
+    Tabulated over the line-up's feasible range from the max-margin split
+    (``LineupAnalysis.point``); a demand outside the range is clipped to it.
+    Like the ranges, computed at the centre of the viscosity's 5 % bucket
+    (so the table and the range are of the same oil) and shared in the
+    process. The same interface as ``controller.split.SplitMap``.
+    """
+
+    def __init__(self, analysis: LineupAnalysis, lineup: Lineup, viscosity_m2_s: float, points: int = 41):
+        rng = analysis.feasible_range(lineup, viscosity_m2_s)
+        if rng is None:
+            raise ValueError(f"line-up {lineup_name(analysis.names, lineup)} holds no flow within the limits")
+        bucket = analysis.bucket(viscosity_m2_s)
+        nu = VISCOSITY_BUCKET**bucket
+        self.analysis = analysis
+        self.lineup = lineup
+        self.range = rng
+        self.viscosity_m2_s = nu
+        self.flow_min_m3_s, self.flow_max_m3_s = rng.flow_min_m3_s, rng.flow_max_m3_s
+        key = (tuple(lineup), bucket, int(points))
+        if key not in analysis.map_cache:
+            q = np.linspace(self.flow_min_m3_s, self.flow_max_m3_s, points)
+            pts = [analysis.point(lineup, float(x), nu) for x in q]
+            keep = [i for i, p in enumerate(pts) if p is not None]
+            analysis.map_cache[key] = (q[keep], np.array([pts[i] for i in keep]))
+        self._q, self._speeds = analysis.map_cache[key]
+        self.line = analysis.line
+
+    def speeds(self, flow_m3_s: float) -> tuple[float, ...]:
+        q = self.clip(flow_m3_s)
+        return tuple(float(np.interp(q, self._q, self._speeds[:, k])) for k in range(self._speeds.shape[1]))
+
+    def clip(self, flow_m3_s: float) -> float:
+        return min(max(flow_m3_s, self.flow_min_m3_s), self.flow_max_m3_s)
+
+    def flow_for_speeds(self, speeds) -> float:
+        return steady_flow(self.line, tuple(float(v) for v in speeds), self.viscosity_m2_s)

@@ -1,0 +1,82 @@
+"""What every ``oilpipe`` command shares: one-line errors, output directories, SIGTERM as SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import tempfile
+from pathlib import Path
+
+from oilpipe.config import ConfigError
+
+__all__ = ["OneLineParser", "check_out_dir", "terminate_like_interrupt", "terminated_by", "one_line"]
+
+_terminated: list[int] = []
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (``PROG: error: ...``), exit code 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def one_line(text: str) -> str:
+    """A possibly multi-line message as one line ("a\\n  - b\\n  - c" -> "a: b; c")."""
+    lines = [ln.strip().removeprefix("- ").strip() for ln in str(text).splitlines() if ln.strip()]
+    if not lines:
+        return ""
+    head, rest = lines[0], lines[1:]
+    if not rest:
+        return head
+    return f"{head.rstrip(':')}: " + "; ".join(rest)
+
+
+def check_out_dir(path: Path | str, option: str = "--out") -> Path:
+    """Create the output directory (and parents) and prove it writable, before any long work.
+
+    Raises :class:`ConfigError` with one line naming the directory and the reason.
+    """
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError(f"{option} {out}: exists and is not a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"{option} {out}: cannot create it ({exc.strerror or exc})") from None
+    if not out.is_dir():
+        raise ConfigError(f"{option} {out}: exists and is not a directory")
+    try:
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".oilpipe-write-check-"):
+            pass
+    except OSError as exc:
+        raise ConfigError(f"{option} {out}: cannot write there ({exc.strerror or exc})") from None
+    return out
+
+
+def _on_sigterm(signum, frame) -> None:
+    if _terminated:  # a second one while we clean up: the cleanup goes on
+        return
+    _terminated.append(signum)
+    raise KeyboardInterrupt
+
+
+def terminate_like_interrupt() -> None:
+    """SIGTERM raises KeyboardInterrupt in the main thread, as SIGINT does: ``finally`` blocks run.
+
+    Commands with an event loop of their own (plant, controller) replace it with their loop's handler
+    while they run; each handles both signals alike.
+    """
+    if os.name == "posix":
+        signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def terminated_by() -> int | None:
+    """The signal that ended the command (SIGTERM), or None (SIGINT or none)."""
+    return _terminated[0] if _terminated else None
+
+
+def print_error(prog: str, message: str) -> None:
+    print(f"{prog}: {one_line(message)}", file=sys.stderr, flush=True)

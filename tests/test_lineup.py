@@ -1,0 +1,213 @@
+"""Station line-ups (issue 12): feasible ranges checked on the plant, re-planning after a trip, changes on
+demand (advised and applied, or automatic), a stop that never raises pressure, and both controllers
+reporting an unreachable setpoint the same way. Judged on the plant's truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.lineup import VISCOSITY_BUCKET, LineupAnalysis, LineupMap
+from controller.settings import load_controller_settings
+from oilpipe.config import load_plant_config
+from oilpipe.hydraulics.line import Line
+from oilpipe.hydraulics.steady import steady_flow
+from oilpipe.scenarios import (
+    CommandEvent,
+    LineupEvent,
+    NoiseConfig,
+    Scenario,
+    SetpointStep,
+    StationTripEvent,
+    ViscosityStep,
+)
+from oilpipe.study import evaluate, run_scenario
+from plant_sim.model import LumpedPlant
+
+PLANT = load_plant_config()
+SETTINGS = load_controller_settings()
+LINE = Line.from_config(PLANT)
+LIM = PLANT.limits
+BOTH, HEAD, TAIL = (0, 1), (0,), (1,)
+
+
+def _settings(mode: str):
+    return SETTINGS.model_copy(update={"lineup": SETTINGS.lineup.model_copy(update={"mode": mode})})
+
+
+@pytest.fixture(scope="module")
+def analysis() -> LineupAnalysis:
+    return LineupAnalysis(PLANT, SETTINGS.split.suction_margin_bar, SETTINGS.lineup.pressure_margin_bar)
+
+
+def _settle(speeds, running, nu, flow):
+    plant = LumpedPlant(PLANT, flow_m3_s=flow, speeds=tuple(speeds))
+    for k, on in enumerate(running):
+        plant.set_running(k, on)
+    plant.set_viscosity(nu)
+    for _ in range(600):
+        out = plant.step(tuple(speeds), 2.0)
+    return out
+
+
+def _bucket(nu: float) -> float:
+    """The viscosity the analysis computes a range at (its cache's 5 % buckets)."""
+    return VISCOSITY_BUCKET ** round(math.log(nu) / math.log(VISCOSITY_BUCKET))
+
+
+@pytest.mark.parametrize("nu", [_bucket(3e-6), _bucket(4e-6), _bucket(8e-6)])
+def test_every_range_holds_on_the_plant_and_ends_at_a_limit(analysis, nu):
+    ranges = analysis.ranges(nu)
+    assert ranges[BOTH] is not None and ranges[HEAD] is not None
+    for lineup, rng in ranges.items():
+        if rng is None:
+            continue
+        for q in (rng.flow_min_m3_s, 0.5 * (rng.flow_min_m3_s + rng.flow_max_m3_s), rng.flow_max_m3_s):
+            speeds = analysis.point(lineup, q, nu)
+            assert speeds is not None, (lineup, q)
+            running = [k in lineup for k in range(2)]
+            assert all((s == 0.0) != on for s, on in zip(speeds, running, strict=True))
+            # Independently: the plant's own hydraulics settle at that flow and hold every limit.
+            assert steady_flow(LINE, speeds, nu) == pytest.approx(q, rel=2e-3)
+            out = _settle(speeds, running, nu, q)
+            assert out.flow_m3_s == pytest.approx(q, rel=2e-3)
+            assert out.max_pressure_bar <= LIM.pressure_max_bar + 1e-6
+            assert out.min_line_bar >= LIM.line_pressure_min_bar - 1e-6
+            assert max(out.station_dp_mpa) <= LIM.station_dp_max_mpa + 1e-6
+            if running[1]:
+                assert out.suction_bar[1] >= 8.0
+        # Just beyond either end no split holds the limits.
+        assert analysis.point(lineup, rng.flow_max_m3_s + 0.003, nu) is None
+        if rng.flow_min_m3_s > 0.01:
+            assert analysis.point(lineup, rng.flow_min_m3_s - 0.003, nu) is None
+
+
+def test_the_head_station_alone_covers_what_two_cannot(analysis):
+    """NPS-1 alone holds about 0.55 m3/s at 4e-6; at high viscosity two stations cannot go below about
+    0.50 m3/s, and NPS-1 alone can; NPS-2 alone holds nothing (the inlet cannot feed its suction)."""
+    assert analysis.feasible_range(HEAD, 4e-6).flow_max_m3_s == pytest.approx(0.55, abs=0.02)
+    assert analysis.feasible_range(TAIL, 4e-6) is None
+    both, head = analysis.feasible_range(BOTH, 8e-6), analysis.feasible_range(HEAD, 8e-6)
+    assert both.flow_min_m3_s > 0.45
+    assert head.contains(0.45) and not both.contains(0.45)
+
+
+def test_the_map_follows_the_range(analysis):
+    m = LineupMap(analysis, HEAD, 4e-6)
+    assert m.speeds(m.flow_max_m3_s + 0.1) == m.speeds(m.flow_max_m3_s)  # clipped
+    assert m.speeds(0.45)[1] == 0.0
+    assert m.flow_for_speeds(m.speeds(0.45)) == pytest.approx(0.45, rel=2e-3)
+
+
+def _steady(setpoint, nu=4e-6, events=(), duration=2400.0, setpoints=()):
+    return Scenario(name="lineup", duration_s=duration, start_from_rest=False, startup_s=0.0,
+                    setpoint=(SetpointStep(t_s=0.0, flow_m3_s=setpoint), *setpoints),
+                    viscosity=(ViscosityStep(t_s=0.0, m2_s=nu),),
+                    noise=NoiseConfig(flow_sigma_m3_s=0.005, pressure_sigma_bar=0.02, seed=3), events=tuple(events))
+
+
+def _col(rec, key) -> np.ndarray:
+    """A column of the record, text columns included."""
+    return np.array([r[key] for r in rec.rows])
+
+
+def _after(rec, t0, key):
+    return _col(rec, key)[rec.column("t_s") >= t0]
+
+
+@pytest.mark.parametrize("controller", ["mpc", "pid"])
+def test_a_trip_re_plans_onto_the_head_station(analysis, controller):
+    sc = _steady(0.60, events=[StationTripEvent(t_s=600.0, station="NPS2")])
+    rec = run_scenario(sc, PLANT, SETTINGS, controller)
+    m = evaluate(rec)
+    assert m["limit_violation_cycles"] == 0
+    modes = set(_after(rec, 600.0, "mode"))
+    assert "Stopping" not in modes and "Stopped" not in modes, modes
+    # The line goes on at the largest flow NPS-1 alone holds, within the band of it.
+    q_max = analysis.feasible_range(HEAD, 4e-6).flow_max_m3_s
+    late = _after(rec, 1500.0, "flow_true_m3_s")
+    assert np.all(np.abs(late - q_max) < 0.02 * q_max), (late.min(), late.max(), q_max)
+    # Both controllers say so the same way: the setpoint unreachable, on NPS1 alone.
+    assert all(_after(rec, 1500.0, "setpoint_unreachable"))
+    assert set(_after(rec, 1500.0, "lineup")) == {"NPS1"}
+    # Nothing is commanded to the tripped station.
+    assert np.all(_after(rec, 602.0, "nps2_speed_cmd") == 0.0)
+
+
+@pytest.mark.parametrize("controller", ["mpc", "pid"])
+def test_a_commanded_stop_never_raises_pressure(controller):
+    sc = _steady(0.62, events=[CommandEvent(t_s=600.0, command="stop")], duration=2400.0)
+    rec = run_scenario(sc, PLANT, SETTINGS, controller)
+    assert evaluate(rec)["limit_violation_cycles"] == 0
+    p1 = _after(rec, 600.0, "nps1_discharge_bar")
+    flow = _after(rec, 600.0, "flow_true_m3_s")
+    assert p1.max() <= p1[0] + 0.3, (p1[0], p1.max())  # not raised on the way down (noise-free truth)
+    assert flow.max() <= flow[0] + 0.002
+    assert flow[-1] < 0.05 and set(_after(rec, 2300.0, "mode")) == {"Stopped"}
+
+
+def test_a_stop_after_a_trip_commands_only_the_station_left():
+    sc = _steady(0.55, events=[StationTripEvent(t_s=400.0, station="NPS2"), CommandEvent(t_s=1200.0, command="stop")])
+    rec = run_scenario(sc, PLANT, SETTINGS, "mpc")
+    assert evaluate(rec)["limit_violation_cycles"] == 0
+    assert np.all(_after(rec, 402.0, "nps2_speed_cmd") == 0.0)
+    p1 = _after(rec, 1200.0, "nps1_discharge_bar")
+    assert p1.max() <= p1[0] + 0.3
+
+
+def test_advise_then_apply_the_advised_lineup(analysis):
+    """At high viscosity two stations cannot go as low as 0.45: the controller advises NPS-1 alone, and the
+    operator's apply starts the planned change; the line then holds the setpoint."""
+    sc = _steady(0.55, nu=8e-6, setpoints=(SetpointStep(t_s=300.0, flow_m3_s=0.45),),
+                 events=[LineupEvent(t_s=600.0)])
+    rec = run_scenario(sc, PLANT, _settings("advise"), "mpc")
+    assert evaluate(rec)["limit_violation_cycles"] == 0
+    t = rec.column("t_s")
+    before = [r for r in rec.rows if 400.0 <= r["t_s"] < 600.0]
+    assert all(r["lineup"] == "NPS1+NPS2" for r in before)
+    assert all(r["setpoint_unreachable"] for r in before[10:])
+    assert all("NPS1" in str(r.get("lineup_advice", "")) for r in before[10:])
+    applied = [tr for tr in rec.transitions if "applied by scenario" in tr["reason"]]
+    assert applied, rec.transitions
+    flow = rec.column("flow_true_m3_s")
+    late = (t > 1500.0)
+    assert set(_col(rec, "lineup")[late]) == {"NPS1"}
+    assert np.abs(flow[late] - 0.45).max() < 0.02 * 0.45
+
+
+def test_apply_is_refused_when_nothing_is_advised():
+    sc = _steady(0.55, events=[LineupEvent(t_s=300.0)], duration=600.0)
+    rec = run_scenario(sc, PLANT, _settings("advise"), "mpc")
+    refused = [tr for tr in rec.transitions if "refused" in tr["reason"]]
+    assert refused and "no line-up is advised" in refused[0]["reason"]
+    assert set(_col(rec, "lineup")) == {"NPS1+NPS2"}
+
+
+@pytest.mark.parametrize("controller", ["mpc", "pid"])
+def test_auto_changes_lineup_and_back(controller):
+    sc = _steady(0.55, nu=8e-6, duration=3600.0,
+                 setpoints=(SetpointStep(t_s=300.0, flow_m3_s=0.45), SetpointStep(t_s=1800.0, flow_m3_s=0.58)))
+    rec = run_scenario(sc, PLANT, _settings("auto"), controller)
+    assert evaluate(rec)["limit_violation_cycles"] == 0
+    t = rec.column("t_s")
+    flow = rec.column("flow_true_m3_s")
+    lineup = _col(rec, "lineup")
+    mid = (t > 1200.0) & (t < 1800.0)
+    assert set(lineup[mid]) == {"NPS1"}
+    assert np.abs(flow[mid] - 0.45).max() < 0.02 * 0.45
+    late = t > 3000.0
+    assert set(lineup[late]) == {"NPS1+NPS2"}
+    assert np.abs(flow[late] - 0.58).max() < 0.02 * 0.58
+
+
+def test_start_from_rest_on_the_head_station_alone():
+    sc = Scenario(name="head-start", duration_s=2400.0, startup_s=900.0, start_from_rest=True,
+                  setpoint=(SetpointStep(t_s=0.0, flow_m3_s=0.42),), viscosity=(ViscosityStep(t_s=0.0, m2_s=8e-6),),
+                  noise=NoiseConfig(seed=2))
+    rec = run_scenario(sc, PLANT, _settings("auto"), "mpc")
+    assert evaluate(rec)["limit_violation_cycles"] == 0
+    assert np.all(rec.column("nps2_speed_cmd") == 0.0)  # NPS-2 never runs
+    late = _after(rec, 1500.0, "flow_true_m3_s")
+    assert np.abs(late - 0.42).max() < 0.02 * 0.42
