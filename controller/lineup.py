@@ -11,14 +11,15 @@ with G the friction gradient. A flow is feasible for a line-up when some
 rises, each within its station's speed range, keep every running
 station's discharge below P_max, its rise below dP max and its suction
 above its minimum (with a margin), and the line within [P_min, P_max] on
-the route. One running station has a single rise (the check is vectorised
-over the flow grid); several are a linear program in the rises (HiGHS,
-``scipy.optimize.linprog``) whose optimum is the split with the largest
-margin to its nearest limit, which is also the split the line-up map
-hands the PID.
+the route. One running station has a single rise, two have one free rise
+(their sum is fixed): both checks are intervals, vectorised over the flow
+grid, and take microseconds, so a range is computed inside a cycle even at
+60x real time. Three or more are a linear program in the rises (HiGHS,
+``scipy.optimize.linprog``); its optimum, the split with the largest
+margin to its nearest limit, is also the split the line-up map hands the
+PID.
 
-Computed per viscosity and cached (the viscosity is rounded to 1 %):
-changes of line-up are rare and decided outside the fast path.
+Computed per 5 % of viscosity and cached in the process.
 """
 
 from __future__ import annotations
@@ -110,6 +111,7 @@ class LineupAnalysis:
         self._cache: dict[tuple[Lineup, float], LineupRange | None] = shared["ranges"]
         self.range_cache = self._cache
         self.map_cache: dict[tuple[Lineup, int, int], tuple[NDArray, NDArray]] = shared["maps"]
+        self._rows_cache: dict[Lineup, tuple[NDArray, NDArray, NDArray]] = {}
 
     def lineups(self) -> list[Lineup]:
         """Every non-empty line-up, the full one first, then by size."""
@@ -132,60 +134,152 @@ class LineupAnalysis:
     def point(self, lineup: Lineup, flow_m3_s: float, viscosity_m2_s: float) -> tuple[float, ...] | None:
         """Speeds of every station (0 off the line-up) holding ``flow_m3_s`` with the largest margin; None if
         no split holds every limit."""
-        res = self._solve(lineup, flow_m3_s, viscosity_m2_s)
+        lineup = tuple(lineup)
+        res = (self._solve_pair(lineup, flow_m3_s, viscosity_m2_s) if len(lineup) == 2
+               else self._solve(lineup, flow_m3_s, viscosity_m2_s))
         return None if res is None else res[1]
+
+    def _rows(self, lineup: Lineup) -> tuple[NDArray, NDArray, NDArray]:
+        """Every limit of a line-up as rows ``A r <= const + S @ base``: ``r`` the running stations' rises,
+        ``base`` the pressure at each node without any rise (it alone depends on the flow)."""
+        key = tuple(lineup)
+        if key not in self._rows_cache:
+            m, nodes = len(lineup), len(self._x)
+            up = self._upstream[:, list(lineup)]
+            A, S, const = [], [], []
+
+            def row(a: NDArray, s_node: int | None, s_sign: float, c: float) -> None:
+                s_row = np.zeros(nodes)
+                if s_node is not None:
+                    s_row[s_node] = s_sign
+                A.append(a)
+                S.append(s_row)
+                const.append(c)
+
+            for j, k in enumerate(lineup):
+                i = int(self._idx[k])
+                row(up[i], i, -1.0, self._p_max)  # discharge of k <= P_max
+                row(np.eye(m)[j], None, 0.0, self._dp_max)  # rise of k <= dP max
+                if self._s_min[k] is not None and k > 0:
+                    row(-(up[i] - np.eye(m)[j]), i, 1.0, -self._s_min[k])  # suction of k >= its minimum
+            for i in np.flatnonzero(self._mask):
+                row(-up[i], int(i), 1.0, -self._p_min)  # line >= P_min on the route
+            for i in range(nodes):
+                row(up[i], i, -1.0, self._p_max)  # line <= P_max everywhere
+            self._rows_cache[key] = (np.array(A), np.array(S), np.array(const))
+        return self._rows_cache[key]
+
+    def _base_bar(self, q: NDArray, nu: float) -> tuple[NDArray, NDArray]:
+        """(pressure at every node without any rise [nodes x flows], the rises' sum each flow needs)."""
+        g = self._friction_bar_m(q, nu)
+        base = self._p_in - np.outer(self._x, g) - self._dz[:, None]
+        return base, g * self._length + self._static
 
     def _solve(self, lineup: Lineup, q: float, nu: float) -> tuple[float, tuple[float, ...]] | None:
         """(margin [bar], speeds) of the max-min-margin split at flow q, or None if infeasible."""
         if not lineup or q <= 0.0:
             return None
-        g = float(self._friction_bar_m(np.array([q]), nu)[0])
-        total = g * self._length + self._static
+        base, total = self._base_bar(np.array([q]), nu)
+        A, S, const = self._rows(lineup)
         m = len(lineup)
         # Variables [r_k for k in lineup] + [t]; maximise t: every limit holds with margin t (bar).
-        A, b = [], []
-        base = self._p_in - g * self._x - self._dz  # pressure at each node without any rise
-        up = self._upstream[:, list(lineup)]
-        for j, k in enumerate(lineup):
-            i = self._idx[k]
-            row = np.zeros(m + 1)
-            row[: m] = up[i]
-            row[-1] = 1.0
-            A.append(row)
-            b.append(self._p_max - base[i])  # discharge of k <= P_max
-            row = np.zeros(m + 1)
-            row[j], row[-1] = 1.0, 1.0
-            A.append(row)
-            b.append(self._dp_max)  # rise of k <= dP max
-            if self._s_min[k] is not None and k > 0:
-                row = np.zeros(m + 1)
-                row[: m] = -(up[i] - np.eye(m)[j])  # suction of k = discharge of k - r_k
-                row[-1] = 1.0
-                A.append(row)
-                b.append(base[i] - self._s_min[k])
-        ones = np.ones((len(self._x), 1))
-        A.extend(np.hstack([-up[self._mask], ones[self._mask]]))  # line >= P_min on the route
-        b.extend(base[self._mask] - self._p_min)
-        A.extend(np.hstack([up, ones]))  # line <= P_max everywhere
-        b.extend(self._p_max - base)
+        a_ub = np.hstack([A, np.ones((len(A), 1))])
+        b_ub = const + S @ base[:, 0]
         bounds = [self._rise_bounds_bar(k, q) for k in lineup] + [(None, 50.0)]
         c = np.zeros(m + 1)
         c[-1] = -1.0
         a_eq = np.zeros((1, m + 1))
         a_eq[0, :m] = 1.0
         try:
-            res = linprog(c, A_ub=np.array(A), b_ub=np.array(b), A_eq=a_eq, b_eq=[total], bounds=bounds,
+            res = linprog(c, A_ub=a_ub, b_ub=b_ub, A_eq=a_eq, b_eq=[float(total[0])], bounds=bounds,
                           method="highs")
         except ValueError:
             return None
         if not res.success or res.x[-1] < 0.0:
             return None
+        return float(res.x[-1]), self._speeds(lineup, res.x[:m], q)
+
+    def _speeds(self, lineup: Lineup, rises_bar, q: float) -> tuple[float, ...]:
         speeds = [0.0] * self.n
         rho = self.plant.pipeline.density_kg_m3
         for j, k in enumerate(lineup):
-            speeds[k] = min(max(speed_for_pressure_rise(res.x[j] * BAR, q, self._curves[k], rho),
+            speeds[k] = min(max(speed_for_pressure_rise(float(rises_bar[j]) * BAR, q, self._curves[k], rho),
                                 float(self._n_min[k])), float(self._n_max[k]))
-        return float(res.x[-1]), tuple(speeds)
+        return tuple(speeds)
+
+    def _solve_pair(self, lineup: Lineup, q: float, nu: float) -> tuple[float, tuple[float, ...]] | None:
+        """The linear program's answer for two running stations without a solver: with the sum fixed, the
+        margin is a concave piecewise-linear function of the first rise (the smallest slack over every
+        limit), maximised over the rise's interval by golden-section search. Unlike the solver's vertex, a
+        tie is broken by the centre of the best splits."""
+        if q <= 0.0:
+            return None
+        base, total = self._base_bar(np.array([q]), nu)
+        A, S, const = self._rows(lineup)
+        b = const + S @ base[:, 0]
+        a = A[:, 0] - A[:, 1]
+        rhs = b - A[:, 1] * float(total[0])
+        (lo0, hi0), (lo1, hi1) = self._rise_bounds_bar(lineup[0], q), self._rise_bounds_bar(lineup[1], q)
+        lower, upper = max(lo0, total[0] - hi1), min(hi0, total[0] - lo1)
+        if lower > upper + 1e-9:
+            return None
+
+        def margin(r1: float) -> float:
+            return float(np.min(rhs - a * r1))
+
+        inv_phi = (math.sqrt(5.0) - 1.0) / 2.0
+        x0, x1 = lower, upper
+        c, d = x1 - inv_phi * (x1 - x0), x0 + inv_phi * (x1 - x0)
+        fc, fd = margin(c), margin(d)
+        while x1 - x0 > 1e-9:
+            if fc >= fd:
+                x1, d, fd = d, c, fc
+                c = x1 - inv_phi * (x1 - x0)
+                fc = margin(c)
+            else:
+                x0, c, fc = c, d, fd
+                d = x0 + inv_phi * (x1 - x0)
+                fd = margin(d)
+        t = margin(0.5 * (x0 + x1))
+        if t < -1e-9:
+            return None
+        # Where the nearest limit does not depend on the split (a pressure below both stations), the best
+        # margin holds on an interval of splits: take its centre, the split farthest from the other limits.
+        hold = rhs - max(t, 0.0) + 1e-9
+        pos, neg = a > 1e-12, a < -1e-12
+        hi_t = min(upper, float(np.min(hold[pos] / a[pos]))) if np.any(pos) else upper
+        lo_t = max(lower, float(np.max(hold[neg] / a[neg]))) if np.any(neg) else lower
+        r1 = 0.5 * (lo_t + hi_t) if lo_t <= hi_t else 0.5 * (x0 + x1)
+        t = min(margin(r1), 50.0)
+        return t, self._speeds(lineup, (r1, float(total[0]) - r1), q)
+
+    def _pair_feasible(self, lineup: Lineup, q: NDArray, nu: float) -> NDArray[np.bool_]:
+        """Two running stations, every flow of ``q`` at once: the rises' sum is fixed, so the first rise
+        alone is free and every limit is an interval on it; feasible where the intervals meet. The same
+        set as the linear program's (margin >= 0), without a solver: microseconds, not a cycle's budget."""
+        base, total = self._base_bar(q, nu)
+        A, S, const = self._rows(lineup)
+        b = const[:, None] + S @ base  # rows x flows
+        a = A[:, 0] - A[:, 1]
+        rhs = b - A[:, 1][:, None] * total[None, :]  # a r1 <= rhs
+        k0, k1 = lineup
+        c0, c1 = self._curves[k0], self._curves[k1]
+        scale = self._rho_g / BAR
+        lo0 = np.maximum(c0.a0_m * self._n_min[k0] ** 2 - c0.a1_s2_m5 * q * q, 0.0) * scale
+        hi0 = np.maximum(c0.a0_m * self._n_max[k0] ** 2 - c0.a1_s2_m5 * q * q, 0.0) * scale
+        lo1 = np.maximum(c1.a0_m * self._n_min[k1] ** 2 - c1.a1_s2_m5 * q * q, 0.0) * scale
+        hi1 = np.maximum(c1.a0_m * self._n_max[k1] ** 2 - c1.a1_s2_m5 * q * q, 0.0) * scale
+        lower = np.maximum(lo0, total - hi1)
+        upper = np.minimum(hi0, total - lo1)
+        pos, neg, zero = a > 1e-12, a < -1e-12, np.abs(a) <= 1e-12
+        if np.any(pos):
+            upper = np.minimum(upper, np.min(rhs[pos] / a[pos, None], axis=0))
+        if np.any(neg):
+            lower = np.maximum(lower, np.max(rhs[neg] / a[neg, None], axis=0))
+        ok = lower <= upper + 1e-9
+        if np.any(zero):
+            ok &= np.all(rhs[zero] >= -1e-9, axis=0)
+        return ok & (q > 0.0)
 
     # ---------------------------------------------------------------- the range
     @staticmethod
@@ -219,19 +313,26 @@ class LineupAnalysis:
 
     def _range(self, lineup: Lineup, nu: float) -> LineupRange | None:
         q = self._q_grid
+        step = 1
         if len(lineup) == 1:
             ok = self._single_feasible(lineup[0], q, nu)
 
             def feasible(x: float) -> bool:
                 return bool(self._single_feasible(lineup[0], np.array([x]), nu)[0])
+        elif len(lineup) == 2:
+            ok = self._pair_feasible(lineup, q, nu)
+
+            def feasible(x: float) -> bool:
+                return bool(self._pair_feasible(lineup, np.array([x]), nu)[0])
         else:
             # The LP is the costly part: a coarse scan (every 10th grid flow) finds the feasible run, and
             # bisection finds its ends.
-            coarse = q[::10]
+            step = 10
+            coarse = q[::step]
             ok_c = np.array([self._solve(lineup, float(x), nu) is not None for x in coarse])
             ok = np.zeros(len(q), dtype=bool)
             for i in np.flatnonzero(ok_c):
-                ok[i * 10] = True
+                ok[i * step] = True
 
             def feasible(x: float) -> bool:
                 return self._solve(lineup, x, nu) is not None
@@ -239,9 +340,8 @@ class LineupAnalysis:
         if len(idx) == 0:
             return None
         # The longest run of feasible flows, its ends refined by bisection.
-        gaps = np.flatnonzero(np.diff(idx) > (1 if len(lineup) == 1 else 10)) + 1
+        gaps = np.flatnonzero(np.diff(idx) > step) + 1
         run = max(np.split(idx, gaps), key=len)
-        step = 1 if len(lineup) == 1 else 10
         first, last = run[0], run[-1]
         lo = q[first] if first - step < 0 else _edge(feasible, q[first - step], q[first])
         hi = q[last] if last + step >= len(q) else _edge(feasible, q[last + step], q[last])

@@ -107,6 +107,8 @@ class CommFaults:
     latency_s: float = 0.0
     latency_until: float = 0.0
     dropped: int = 0
+    delayed: int = 0
+    """Requests answered late by the latency fault (for a test to tell delayed from slow answers)."""
 
     def no_answer(self, now: float | None = None) -> bool:
         return (time.monotonic() if now is None else now) < self.no_answer_until
@@ -134,6 +136,7 @@ class CommFaults:
             "latency_s": self.latency(now),
             "latency_left_s": left(self.latency_until) if self.latency(now) else 0.0,
             "dropped_requests": self.dropped,
+            "delayed_requests": self.delayed,
         }
 
 
@@ -656,6 +659,7 @@ class ModbusPlcServer:
             return None
         delay = self.faults.latency()
         if delay > 0.0:
+            self.faults.delayed += 1
             await asyncio.sleep(delay)
         if set_values is None:
             return None  # reads are open to anyone

@@ -104,7 +104,6 @@ MODULES: dict[str, tuple[str, ...]] = {
 # "module::test function" -> markers added to every case of that test (a kind replaces the module's).
 TESTS: dict[str, tuple[str, ...]] = {
     # --- realtime: wall clocks, latencies, real-time lockouts
-    "test_dispatch_units::test_user_store_reloads_and_locks_out": (RT,),         # 0.5 s lockout, wall clock
     "test_hil::test_timed_hil_applies_operator_events_through_opcua": (RT,),     # 20x real time
     "test_plant_process::test_real_time_clock_follows_the_time_scale_and_refuses_step_requests": (RT,),
     "test_plant_process::test_a_slow_model_step_does_not_stall_modbus_answers": (RT,),  # answer latency
@@ -113,7 +112,6 @@ TESTS: dict[str, tuple[str, ...]] = {
     "test_plant_process_plc::test_watchdog_in_real_time_within_the_configured_time": (RT,),
     "test_plc_defences_process::test_a_faulty_writer_commanding_full_speed_in_real_time_breaks_no_limit": (
         RT, SLOW),                                                                # 25x real time; 17 s
-    "test_service_config::test_deadline_ticker_does_not_drift_and_skips_missed_ticks": (RT,),
     "test_shipped_cli::test_controller_runs_at_ten_times_real_time_with_the_shipped_config": (RT,),
     "test_shipped_cli::test_sigterm_to_hil_stops_its_plant_and_controller": (RT,),  # hil at 10x
     "test_shipped_watchdog::test_a_hung_or_killed_controller_still_loses_the_stations": (INTEG, RT),  # processes
@@ -232,6 +230,10 @@ def pytest_collection_modifyitems(config, items):
             unknown.add(module)
         for m in sorted(marks):
             item.add_marker(getattr(pytest.mark, m))
+        if RT in marks:
+            # One xdist group (--dist loadgroup in pyproject.toml): the realtime tests run one after the
+            # other on one worker, never two real-time clocks competing for the two cores.
+            item.add_marker(pytest.mark.xdist_group("realtime"))
     problems = [f"{m} is not in the tier table of tests/conftest.py (MODULES): marked integration; add it"
                 for m in sorted(unknown)]
     for key in TESTS:  # an entry whose test was renamed or removed would mark nothing

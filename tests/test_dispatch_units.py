@@ -70,7 +70,8 @@ def test_dispatch_user_tool_adds_lists_and_removes(tmp_path, monkeypatch, capsys
 
 def test_user_store_reloads_and_locks_out(tmp_path):
     path = tmp_path / "users.toml"
-    store = UserStore(path, max_failures=2, lockout_s=0.5)
+    now = [1000.0]
+    store = UserStore(path, max_failures=2, lockout_s=0.5, clock=lambda: now[0])
     assert store.authenticate("otto", "operator-password") is None  # no file: nobody
     write_users(path, {"otto": UserRecord("otto", "operator", hash_password("operator-password"))})
     os.utime(path, (time.time() + 5, time.time() + 5))  # a new mtime even within the clock's resolution
@@ -78,7 +79,9 @@ def test_user_store_reloads_and_locks_out(tmp_path):
     assert store.authenticate("otto", "nope") is None
     assert store.authenticate("otto", "nope") is None  # second failure: locked out
     assert store.authenticate("otto", "operator-password") is None
-    time.sleep(0.6)
+    now[0] += 0.4
+    assert store.authenticate("otto", "operator-password") is None  # still inside the lockout
+    now[0] += 0.2
     assert store.authenticate("otto", "operator-password") is not None
 
 

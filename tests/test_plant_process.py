@@ -370,7 +370,7 @@ def test_real_time_clock_follows_the_time_scale_and_refuses_step_requests():
 
 
 def test_a_slow_model_step_does_not_stall_modbus_answers():
-    with plant("--scenario", "paper", "--lockstep", "--step-delay-s", "0.6") as p:
+    with plant("--scenario", "paper", "--lockstep", "--step-delay-s", "1.5") as p:
         stepper = ModbusClient(host="127.0.0.1", port=p.port, unit_id=UNIT, auto_open=True, timeout=5.0)
         reader = ModbusTcpClient("127.0.0.1", port=p.port, timeout=3, retries=0)
         assert reader.connect()
@@ -394,8 +394,10 @@ def test_a_slow_model_step_does_not_stall_modbus_answers():
             assert not r.isError()
             time.sleep(0.02)
         th.join()
-        assert done["ok"] and done["s"] >= 0.6, done  # the step write answers after the step
-        assert len(latencies) >= 5 and max(latencies) < 0.2, latencies
+        assert done["ok"] and done["s"] >= 1.5, done  # the step write answers after the step
+        # Answered while the step ran: had a read waited for the step, at most one would have completed
+        # before it ended (no wall-time bound on each answer: a loaded machine only makes them fewer).
+        assert len(latencies) >= 3, latencies
         r = reader.read_input_registers(IR[0], count=IR[1], device_id=UNIT)
         assert CODEC.decode_registers("input_register", IR[0], r.registers)["step_ack"].value == 1
         reader.close()

@@ -157,11 +157,12 @@ def test_no_answer_and_latency_from_the_admin_channel():
         assert slow.connect()
         t = time.monotonic()
         assert not slow.read_input_registers(IR[0], count=IR[1], device_id=UNIT).isError()
-        assert time.monotonic() - t >= 0.15
+        assert time.monotonic() - t >= 0.15  # a lower bound: no load makes an answer early
+        delayed = p.admin(cmd="status")["comm"]["delayed_requests"]
+        assert delayed >= 1
         assert p.admin(cmd="clear")["ok"]
-        t = time.monotonic()
         assert not slow.read_input_registers(IR[0], count=IR[1], device_id=UNIT).isError()
-        assert time.monotonic() - t < 0.1
+        assert p.admin(cmd="status")["comm"]["delayed_requests"] == delayed  # answered without the delay
         slow.close()
         mb.close()
         c.close()

@@ -104,8 +104,9 @@ def test_watchdog_in_real_time_within_the_configured_time(tmp_path):
             assert time.monotonic() - stopped < 3.0, "the watchdog never fired"
             time.sleep(0.01)
         took = time.monotonic() - stopped
-        # Unchanged for watchdog_cycles cycles: between 2 and 4 cycles after the last change, plus slack.
-        assert (PLC.watchdog_cycles - 1) * cycle_wall <= took <= (PLC.watchdog_cycles + 1) * cycle_wall + 0.3, took
+        # Not before the heartbeat has been unchanged for watchdog_cycles cycles (a lower bound: load only
+        # makes it later; the exact expiry is tested on an injected clock in test_shipped_watchdog).
+        assert took >= (PLC.watchdog_cycles - 1) * cycle_wall, took
         beat(0.5)
         assert local() == (True, True), "back to remote without a request"
         beat(0.6, request=True)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -78,32 +77,59 @@ def test_controller_command_is_registered_and_rejects_a_bad_config(tmp_path):
     assert out.returncode == 2 and "historian.synchronous" in out.stderr
 
 
-def test_deadline_ticker_does_not_drift_and_skips_missed_ticks():
+_REAL_SLEEP = asyncio.sleep
+
+
+class FakeClock:
+    """A monotonic clock that moves only when the code under test sleeps or the test says so."""
+
+    def __init__(self, t0: float = 100.0):
+        self.now = t0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def work(self, seconds: float) -> None:
+        self.now += seconds
+
+    async def sleep(self, seconds: float) -> None:
+        self.now += max(seconds, 0.0)
+        await _REAL_SLEEP(0)  # still a suspension point, as the real sleep is
+
+
+def test_deadline_ticker_does_not_drift_and_skips_missed_ticks(monkeypatch):
+    """On an injected clock: the grid, the skip of missed ticks and the overrun verdicts exactly."""
     period = 0.05
+    clock = FakeClock()
+    monkeypatch.setattr("controller.service.cycle.asyncio.sleep", clock.sleep)
 
     async def run():
-        ticker = DeadlineTicker(period)
-        starts, overruns = [], []
+        ticker = DeadlineTicker(period, clock=clock)
+        starts, lags, overruns = [], [], []
         for k in range(25):
-            _, over = await ticker.wait()
-            starts.append(time.monotonic())
+            lag, over = await ticker.wait()
+            starts.append(clock())
+            lags.append(lag)
             overruns.append(over)
-            time.sleep(0.01)  # work inside the cycle: must not shift the grid
+            clock.work(0.01)  # work inside the cycle: must not shift the grid
             if k == 10:
-                time.sleep(0.16)  # one long cycle: the next start is late, then back on the grid
-        return ticker, starts, overruns
+                clock.work(0.16)  # one long cycle: the next start is late, then back on the grid
+        return ticker, starts, lags, overruns
 
-    ticker, starts, overruns = asyncio.run(run())
+    ticker, starts, lags, overruns = asyncio.run(run())
     t0 = ticker.t0
-    # Every start lies just after a grid point t0 + j * period (j increases), never before it.
-    offsets = [(s - t0) / period for s in starts]
-    grid = [round(o - 0.25) for o in offsets]
-    late = [(o - g) * period for o, g in zip(offsets, grid, strict=True)]
-    assert sorted(late)[-3] < 0.005, late  # start jitter: only the cycle after the long one is late
-    assert overruns[11] and overruns.count(True) <= 2
-    assert ticker.skipped >= 2  # the missed ticks were skipped, not burst through
-    assert grid[-1] - grid[0] == 24 + ticker.skipped  # 25 starts over the grid with the skipped ticks
-    assert starts[-1] - t0 == pytest.approx(grid[-1] * period, abs=0.005)  # no accumulated drift
+    assert t0 == 100.0
+    grid = [round((s - t0) / period) for s in starts]
+    # Every start is on a grid point (j increases), never before it; only the one after the long cycle is late.
+    assert all(s >= t0 + j * period - 1e-12 for s, j in zip(starts, grid, strict=True))
+    late = [k for k, lag in enumerate(lags) if lag > 1e-9]
+    assert late == [11] and overruns == [k == 11 for k in range(25)]
+    # The long cycle ended 0.17 s after its start, 0.12 s past the next deadline: 2 ticks skipped whole, and
+    # the start counted 0.02 s late against the grid point it took.
+    assert ticker.skipped == 2 and lags[11] == pytest.approx(0.17 - period - 2 * period, abs=1e-9)
+    assert grid == list(range(11)) + [j + 2 for j in range(11, 25)]  # 25 starts over the grid with the skipped ticks
+    assert starts[-1] - t0 == pytest.approx(grid[-1] * period, abs=1e-9)  # no accumulated drift
+    assert ticker.overruns == 1
 
 
 def test_metrics_page_has_the_figures():

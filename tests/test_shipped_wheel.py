@@ -1,13 +1,17 @@
 """The package as a user installs it: a wheel built from this tree, installed (not editable) into a fresh
 venv, run from a directory outside the repository with no OILPIPE_CONFIG_DIR. The config defaults and
-the built-in scenarios come with the package. One test: building and installing take a while."""
+the built-in scenarios come with the package. The wheel goes in without its dependencies: they come from
+the test's own environment by a path entry after the venv's site-packages (not the editable install: a
+path entry's .pth files are not run), so the test checks the package and not PyPI's files again."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+import sysconfig
 import zipfile
+from pathlib import Path
 
 from shipped_support import ROOT
 
@@ -31,14 +35,20 @@ def test_an_installed_wheel_works_without_the_repository(tmp_path):
     venv = tmp_path / "venv"
     assert _run([sys.executable, "-m", "venv", str(venv)], tmp_path, env).returncode == 0
     py = venv / "bin" / "python"
-    inst = _run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", str(wheel)], tmp_path, env)
+    inst = _run([str(py), "-m", "pip", "install", "-q", "--no-deps", "--disable-pip-version-check", str(wheel)],
+                tmp_path, env)
     assert inst.returncode == 0, inst.stdout[-3000:] + inst.stderr[-3000:]
+    site = _run([str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"], tmp_path, env)
+    deps = sysconfig.get_paths()["purelib"]  # this environment's: numpy, asyncua, ... (and the editable oilpipe,
+    (Path(site.stdout.strip()) / "zz_test_deps.pth").write_text(deps + "\n")  # whose finder is not run from here)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     oilpipe = str(venv / "bin" / "oilpipe")
 
-    where = _run([str(py), "-c", "import oilpipe.config as c; print(c.default_config_dir())"], elsewhere, env)
-    assert where.returncode == 0 and str(venv) in where.stdout and "defaults" in where.stdout, where.stdout
+    where = _run([str(py), "-c", "import oilpipe.config as c; print(c.default_config_dir(), c.__file__)"],
+                 elsewhere, env)
+    assert where.returncode == 0 and "defaults" in where.stdout, where.stdout + where.stderr
+    assert all(part.startswith(str(venv)) for part in where.stdout.split()), where.stdout  # not the repository's
     listed = _run([oilpipe, "scenarios"], elsewhere, env)
     assert listed.returncode == 0, listed.stderr
     got = {line.split()[0] for line in listed.stdout.splitlines() if line.strip()}

@@ -36,6 +36,7 @@ import sys
 import time
 import tomllib
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -179,6 +180,8 @@ class UserStore:
     path: Path
     max_failures: int = 5
     lockout_s: float = 60.0
+    clock: Callable[[], float] = time.monotonic
+    """The lockout's clock (monotonic seconds); a test injects its own."""
     _users: dict[str, UserRecord] = field(default_factory=dict, init=False)
     _mtime: float | None = field(default=None, init=False)
     _loaded: bool = field(default=False, init=False)
@@ -217,10 +220,10 @@ class UserStore:
         f = self._failures.get(name)
         if f is None:
             return 0.0
-        left = f.locked_until - time.monotonic()
+        left = f.locked_until - self.clock()
         if left <= 0:
             return 0.0
-        if address is not None and time.monotonic() - self._trusted.get(name, {}).get(address, -1e18) \
+        if address is not None and self.clock() - self._trusted.get(name, {}).get(address, -1e18) \
                 < TRUSTED_ADDRESS_S:
             return 0.0
         return left
@@ -249,13 +252,13 @@ class UserStore:
         self._failures.pop(name, None)
         if address is not None:
             seen = self._trusted.setdefault(name, {})
-            seen[address] = time.monotonic()
+            seen[address] = self.clock()
             if len(seen) > 64:
                 del seen[min(seen, key=seen.get)]
 
     def failed(self, name: str) -> bool:
         """Count a failure of this name; True when it locks the name out."""
-        now = time.monotonic()
+        now = self.clock()
         f = self._failures.pop(name, None) or _Failures(first=now)
         self._failures[name] = f
         while len(self._failures) > MAX_TRACKED_NAMES:

@@ -78,6 +78,18 @@ class Line:
             self.numerics.colebrook_tolerance,
         )
 
+    def rise_free_pressure_pa(self, gradient_pa_m):
+        """Steady pressure at every node with no station adding anything: the inlet pressure less friction
+        and lift from the head. [Pa] ``gradient_pa_m`` a scalar (-> nodes) or an array of flows' gradients
+        (-> nodes x flows). A station's suction (or discharge) is this at its node plus the rises of the
+        running stations upstream of (or up to) it: the one place that sum is written."""
+        g = np.asarray(gradient_pa_m, dtype=float)
+        lift = self.rho_g * (self.z_m - self.z_m[0])
+        p_in = self.pipeline.inlet_pressure_bar * BAR
+        if g.ndim == 0:
+            return p_in - float(g) * self.x_m - lift
+        return p_in - np.outer(self.x_m, g) - lift[:, None]
+
     def station_rises_pa(self, speeds: tuple[float, ...] | NDArray[np.float64], flow_m3_s: float) -> list[float]:
         rho = self.pipeline.density_kg_m3
         return [
