@@ -221,14 +221,13 @@ class ControlCore:
         grad = line.friction_gradient_pa_m(q, self.viscosity_m2_s) if q > 0.0 else 0.0
         rises = [max(r, 0.0) for r in line.station_rises_pa(  # a stopped station's bypass adds nothing
             tuple(n if self.run[k] and k not in self.lost else 0.0 for k, n in enumerate(self.applied)), q)]
+        base = line.rise_free_pressure_pa(grad)
         out: set[int] = set()
         for k, st in enumerate(p.stations):
             if not self.run[k] or k in self.lost or st.suction_pressure_min_bar is None:
                 continue
-            i = line.station_index[k]
             upstream = sum(rises[j] for j in range(k) if self.run[j] and j not in self.lost and j not in out)
-            suction_bar = (p.inlet_pressure_bar * 1e5 + upstream - grad * line.x_m[i]
-                           - line.rho_g * (line.z_m[i] - line.z_m[0])) / 1e5
+            suction_bar = (base[line.station_index[k]] + upstream) / 1e5
             if suction_bar < st.suction_pressure_min_bar:
                 out.add(k)
         return out

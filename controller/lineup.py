@@ -83,8 +83,6 @@ class LineupAnalysis:
         self.n = len(p.stations)
         self._rho_g = p.density_kg_m3 * G_M_S2
         self._x = self.line.x_m
-        self._dz = self.line.rho_g * (self.line.z_m - self.line.z_m[0]) / BAR
-        self._p_in = p.inlet_pressure_bar
         self._static = self.line.static_back_pressure_pa / BAR
         self._length = p.length_m
         self._station_x = np.array([s.position_km * 1e3 for s in p.stations])
@@ -172,8 +170,7 @@ class LineupAnalysis:
     def _base_bar(self, q: NDArray, nu: float) -> tuple[NDArray, NDArray]:
         """(pressure at every node without any rise [nodes x flows], the rises' sum each flow needs)."""
         g = self._friction_bar_m(q, nu)
-        base = self._p_in - np.outer(self._x, g) - self._dz[:, None]
-        return base, g * self._length + self._static
+        return self.line.rise_free_pressure_pa(g * BAR) / BAR, g * self._length + self._static
 
     def _solve(self, lineup: Lineup, q: float, nu: float) -> tuple[float, tuple[float, ...]] | None:
         """(margin [bar], speeds) of the max-min-margin split at flow q, or None if infeasible."""
@@ -356,7 +353,7 @@ class LineupAnalysis:
         n = np.sqrt(np.maximum(head, 0.0) / c.a0_m)
         ok = (n >= self._n_min[k] - 1e-12) & (n <= self._n_max[k] + 1e-12) & (rise <= self._dp_max) & (rise > 0)
         up = self._upstream[:, k]
-        p = self._p_in - np.outer(self._x, g) - self._dz[:, None] + np.outer(up, rise)  # nodes x flows
+        p = self.line.rise_free_pressure_pa(g * BAR) / BAR + np.outer(up, rise)  # nodes x flows
         ok &= np.all(p <= self._p_max + 1e-12, axis=0)
         if np.any(self._mask):
             ok &= np.all(p[self._mask] >= self._p_min - 1e-12, axis=0)

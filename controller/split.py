@@ -57,8 +57,6 @@ class SplitMap:
         line = self.line
         p = line.pipeline
         grad = line.friction_gradient_pa_m(flow_m3_s, self.viscosity_m2_s)
-        total = grad * p.length_m + line.static_back_pressure_pa
-        i2 = line.station_index[1]
-        drop1 = grad * line.x_m[i2] + line.rho_g * (line.z_m[i2] - line.z_m[0])
-        discharge = p.inlet_pressure_bar * BAR + total
-        return discharge / BAR, float(discharge - drop1) / BAR
+        total = grad * p.length_m + line.static_back_pressure_pa  # NPS-1's rise: the whole balance
+        base = line.rise_free_pressure_pa(grad)
+        return float(base[line.station_index[0]] + total) / BAR, float(base[line.station_index[1]] + total) / BAR

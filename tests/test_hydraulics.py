@@ -165,3 +165,22 @@ def test_check_valve_stops_reverse_flow(line):
         q = step_flow(line, q, (0.0, 0.0), (0.0, 0.0), 4e-6, 2.0, 4)
         assert q >= 0.0
     assert q == 0.0
+
+
+def test_rise_free_pressure_plus_upstream_rises_is_the_steady_profile(line):
+    """The one helper the line-up analysis, the split map and the starved-station check share: at a steady
+    state it gives every station's suction and discharge as the backward-integrated profile does."""
+    nu, speeds = 4.0e-6, (0.83, 0.52)
+    q = steady_flow(line, speeds, nu)
+    prof = pressure_profile(line, q, 0.0, speeds, nu)
+    base = line.rise_free_pressure_pa(line.friction_gradient_pa_m(q, nu))
+    rises = line.station_rises_pa(speeds, q)
+    for k, i in enumerate(line.station_index):
+        upstream = sum(rises[:k])
+        if k:
+            assert (base[i] + upstream) / 1e5 == pytest.approx(prof.suction_bar[k], abs=1e-6)
+        assert (base[i] + upstream + rises[k]) / 1e5 == pytest.approx(prof.discharge_bar[k], abs=1e-6)
+    # Vectorised over flows: one column per flow, the same numbers.
+    grads = np.array([line.friction_gradient_pa_m(x, nu) for x in (0.4, q, 0.6)])
+    table = line.rise_free_pressure_pa(grads)
+    assert table.shape == (len(line.x_m), 3) and np.allclose(table[:, 1], base, rtol=0, atol=1e-6)

@@ -211,3 +211,23 @@ def test_start_from_rest_on_the_head_station_alone():
     assert np.all(rec.column("nps2_speed_cmd") == 0.0)  # NPS-2 never runs
     late = _after(rec, 1500.0, "flow_true_m3_s")
     assert np.abs(late - 0.42).max() < 0.02 * 0.42
+
+
+def test_two_station_intervals_agree_with_the_linear_program():
+    """The pair check (intervals on the free rise) and the max-margin split without a solver against HiGHS:
+    the same feasible flows, the same best margin (the split may differ only where the margin ties)."""
+    a = LineupAnalysis(PLANT)
+    checked = 0
+    for nu in (VISCOSITY_BUCKET**a.bucket(v) for v in (3e-6, 1e-5, 4e-5, 8e-5)):  # the ranges' viscosities
+        rng = a.feasible_range(BOTH, nu)
+        assert rng is not None
+        for q in np.linspace(rng.flow_min_m3_s - 0.02, rng.flow_max_m3_s + 0.02, 30):
+            lp, pair = a._solve(BOTH, float(q), nu), a._solve_pair(BOTH, float(q), nu)
+            near_edge = min(abs(q - rng.flow_min_m3_s), abs(q - rng.flow_max_m3_s)) < 1e-4
+            if not near_edge:
+                assert (lp is None) == (pair is None), (nu, q)
+                assert (lp is None) == (not rng.contains(float(q))), (nu, q)
+            if lp is not None and pair is not None:
+                assert pair[0] == pytest.approx(lp[0], abs=1e-6), (nu, q)
+                checked += 1
+    assert checked >= 60
