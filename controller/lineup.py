@@ -308,7 +308,8 @@ class LineupAnalysis:
     def ranges(self, viscosity_m2_s: float) -> dict[Lineup, LineupRange | None]:
         return {lu: self.feasible_range(lu, viscosity_m2_s) for lu in self.lineups()}
 
-    def _range(self, lineup: Lineup, nu: float) -> LineupRange | None:
+    def _range(self, lineup: Lineup, nu: float, solver: bool = False) -> LineupRange | None:
+        """``solver``: two stations by the linear program too (bench/bench_lineup.py compares the two)."""
         q = self._q_grid
         step = 1
         if len(lineup) == 1:
@@ -316,7 +317,7 @@ class LineupAnalysis:
 
             def feasible(x: float) -> bool:
                 return bool(self._single_feasible(lineup[0], np.array([x]), nu)[0])
-        elif len(lineup) == 2:
+        elif len(lineup) == 2 and not solver:
             ok = self._pair_feasible(lineup, q, nu)
 
             def feasible(x: float) -> bool:

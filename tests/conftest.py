@@ -164,6 +164,7 @@ TESTS: dict[str, tuple[str, ...]] = {
     "test_mpc_warm_restart::test_restored_state_brings_back_the_identified_viscosity_and_disturbance": (SLOW,),  # 1.7 s
     "test_noise_adaptation::test_a_real_fault_is_still_found_at_the_highest_noise": (SLOW,),  # 9.1 s
     "test_noise_adaptation::test_no_handover_at_any_meter_noise": (SLOW,),  # 5 cases, 27.2 s, up to 5.8 s
+    "test_noise_adaptation::test_a_handover_moves_the_true_flow_less_than_the_meter_noise_band": (SLOW,),  # 3 cases, 22 s under load, up to 8 s
     "test_noise_adaptation::test_the_issue_case_the_mpc_at_or_below_the_pid": (SLOW,),  # 7.6 s
     # its module fixture (a real service with its dispatch server): 5.2 s, for three tests
     "test_observability_rules::test_every_metric_of_the_rules_is_on_the_real_metrics_page": (SLOW,),
@@ -252,3 +253,15 @@ def plant_config() -> PlantConfig:
 @pytest.fixture(scope="session")
 def line(plant_config) -> Line:
     return Line.from_config(plant_config)
+
+
+@pytest.fixture
+def procs(tmp_path):
+    """The plant and controller processes a test starts (tests/test_service_support.py), stopped after it."""
+    from test_service_support import ProcessSet
+
+    ps = ProcessSet(tmp_path)
+    try:
+        yield ps
+    finally:
+        ps.close()

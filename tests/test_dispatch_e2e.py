@@ -13,7 +13,6 @@ from asyncua import Client, ua
 from asyncua.crypto import security_policies
 from test_dispatch_harness import CLIENT_URI, PASSWORDS, make_pki, write_test_users
 from test_service_support import (
-    ProcessSet,
     free_port,
     read_plant,
     service_toml,
@@ -22,15 +21,6 @@ from test_service_support import (
 )
 
 from controller.service.dispatch_config import NAMESPACE_URI
-
-
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
 
 
 def test_operator_setpoint_through_the_service_reaches_the_plant(procs, tmp_path):

@@ -153,15 +153,6 @@ def client_context(files: dict[str, Path] | None, ca: Path, version: ssl.TLSVers
 # ---------------------------------------------------------------- helpers
 
 
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
-
-
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory) -> Path:
     return write_scenario(tmp_path_factory.mktemp("scenario") / "tls.toml", "tls", 60.0)

@@ -9,7 +9,14 @@ import pytest
 from controller.mpc.kalman import NoiseEstimator
 from controller.settings import load_controller_settings
 from oilpipe.config import load_plant_config
-from oilpipe.scenarios import NoiseConfig, Scenario, SensorFaultEvent, SetpointStep, ViscosityStep
+from oilpipe.scenarios import (
+    ModeEvent,
+    NoiseConfig,
+    Scenario,
+    SensorFaultEvent,
+    SetpointStep,
+    ViscosityStep,
+)
 from oilpipe.study import evaluate, run_scenario
 
 NOMINAL = 0.005**2
@@ -159,3 +166,23 @@ def test_a_real_fault_is_still_found_at_the_highest_noise():
         # The line is not stopped for it: the flow stays inside the band after the fault was handled.
         late = t > 900.0
         assert np.abs(rec.column("flow_true_m3_s")[late] - 0.55).max() < 0.011 * 2, name
+
+
+@pytest.mark.parametrize("flow_sigma", [0.002, 0.008, 0.012])
+def test_a_handover_moves_the_true_flow_less_than_the_meter_noise_band(flow_sigma):
+    """Auto -> Fallback -> Auto -> Manual -> Auto by operator requests at a steady 0.55 m3/s: in the 2 min after
+    each handover the plant's true flow stays within the meter's noise band (2 sigma) of its mean over the
+    2 min before it, whatever the noise: the incoming controller starts from the applied speeds and the
+    filtered estimate, not from one noisy sample. (A restored state: tests/test_service_faults.py.)"""
+    times = (600.0, 1200.0, 1800.0, 2400.0)
+    sc = _steady(flow_sigma, events=[ModeEvent(t_s=t, mode=m) for t, m in zip(
+        times, ("fallback", "auto", "manual", "auto"), strict=True)], duration_s=2600.0)
+    rec = run_scenario(sc, PLANT, SETTINGS, "mpc")
+    got = [(tr["t_s"], tr["from"], tr["to"]) for tr in rec.transitions if tr["t_s"] > 0.0]
+    assert got == [(600.0, "Auto", "Fallback"), (1200.0, "Fallback", "Auto"), (1800.0, "Auto", "Manual"),
+                   (2400.0, "Manual", "Auto")], rec.transitions
+    t, q = rec.column("t_s"), rec.column("flow_true_m3_s")
+    for th in times:
+        ref = q[(t >= th - 120.0) & (t < th)].mean()
+        excursion = np.abs(q[(t >= th) & (t < th + 120.0)] - ref).max()
+        assert excursion < 2.0 * flow_sigma, (th, excursion)

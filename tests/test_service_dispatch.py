@@ -6,22 +6,12 @@ import asyncio
 import signal
 import socket
 
-import pytest
 from asyncua import Client, ua
-from test_service_support import ProcessSet, free_port, service_toml, wait_until, write_scenario
+from test_service_support import free_port, service_toml, wait_until, write_scenario
 
 from controller.service.dispatch_config import NAMESPACE_URI
 from controller.service.dispatch_security import ensure_server_certificate
 from controller.service.historian import read_cycles, read_events
-
-
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
 
 
 async def read_dispatch(endpoint: str) -> dict:

@@ -38,15 +38,6 @@ SPEED_MAX = [s.speed_max for s in PLANT.pipeline.stations]
 RATE = PLANT.limits.speed_rate_max_per_cycle
 
 
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
-
-
 def assert_speeds_in_range(rows) -> None:
     for r in rows:
         for k in (1, 2):

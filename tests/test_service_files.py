@@ -40,15 +40,6 @@ def plant(tmp_path_factory):
         ps.close()
 
 
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
-
-
 def config(tmp: Path, port: int, historian: str = "") -> Path:
     """The tests' service config with extra ``[historian]`` keys."""
     cfg = service_toml(tmp / "service.toml", tmp, port)

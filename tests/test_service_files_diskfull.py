@@ -25,7 +25,6 @@ import pytest
 from asyncua import Client, ua
 from test_service_support import (
     ROOT,
-    ProcessSet,
     free_port,
     http_get,
     metric,
@@ -57,15 +56,6 @@ def tmpfs(path, size: str, read_only: bool = False):
     finally:
         if subprocess.run(["umount", str(path)], capture_output=True).returncode != 0:
             subprocess.run(["umount", "-l", str(path)], capture_output=True)
-
-
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
 
 
 def fill(path) -> None:

@@ -19,7 +19,6 @@ import os
 import signal
 import time
 
-import pytest
 from asyncua import Client, ua
 from asyncua.crypto import security_policies
 from test_dispatch_harness import CLIENT_URI, PASSWORDS
@@ -42,15 +41,6 @@ from test_service_support import (
 
 from controller.service.dispatch_config import NAMESPACE_URI
 from controller.service.historian import read_cycles, read_events
-
-
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
 
 
 async def operator_writes(endpoint: str, pki, value: float, deadline_s: float = 120.0) -> int:

@@ -29,15 +29,6 @@ COMPARED = (
 )
 
 
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
-
-
 def run_hil(procs: ProcessSet, tmp, scenario: str, io: str = "modbus", controller: str = "mpc",
             timeout_s: float = 240.0):
     """Plant + controller in lockstep on one scenario until the controller ends it; the historian path."""

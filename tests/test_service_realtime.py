@@ -12,7 +12,6 @@ import json
 import signal
 import time
 
-import pytest
 from test_service_support import (
     ProcessSet,
     admin,
@@ -33,15 +32,6 @@ WATCHDOG_WALL_S = 3 * WALL_CYCLE_S  # plant_sim.plc.PlcConfig.watchdog_cycles = 
 PLANT = PlantConfig()
 RATE = PLANT.limits.speed_rate_max_per_cycle
 BUDGETS = "read_budget_s = 0.05\ncompute_budget_s = 0.08\nwrite_budget_s = 0.04\n"
-
-
-@pytest.fixture
-def procs(tmp_path):
-    ps = ProcessSet(tmp_path)
-    try:
-        yield ps
-    finally:
-        ps.close()
 
 
 def start_real_time(procs: ProcessSet, tmp):

@@ -299,7 +299,6 @@ def _attack_main(spec: dict) -> dict:
     from urllib.parse import urlparse
 
     from asyncua import Client, ua
-    from asyncua.client.ua_client import UaClientState
     from asyncua.crypto import security_policies
 
     u = urlparse(spec["url"])
@@ -361,22 +360,11 @@ def _attack_main(spec: dict) -> dict:
             s.close()
 
     def client(source: str, timeout: float = 20.0) -> Client:
+        from test_dispatch_harness import bind_source
+
         c = Client(spec["url"], timeout=timeout)
         c.application_uri = "urn:oilpipe:test:client"
-        uac = c.uaclient
-
-        async def connect_socket(h: str, p: int) -> None:
-            uac._set_state(UaClientState.CONNECTING)
-            try:
-                await asyncio.wait_for(asyncio.get_running_loop().create_connection(
-                    uac._make_protocol, h, p, local_addr=(source, 0)), uac._timeout)
-            except BaseException:
-                uac._set_state(UaClientState.DISCONNECTED)
-                raise
-            uac._set_state(UaClientState.SOCKET_OPEN)
-
-        uac.connect_socket = connect_socket
-        return c
+        return bind_source(c, source)
 
     async def secure(c: Client) -> None:
         await c.set_security(security_policies.SecurityPolicyBasic256Sha256, spec["cert"], spec["key"],
