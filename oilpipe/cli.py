@@ -19,6 +19,7 @@ import tomli_w
 from oilpipe.cliutil import (
     OneLineParser,
     check_out_dir,
+    interruptible,
     one_line,
     terminate_like_interrupt,
     terminated_by,
@@ -59,7 +60,8 @@ def _cmd_study(args: argparse.Namespace) -> int:
         raise ConfigError(f"--controllers: unknown {unknown}; choose from {', '.join(CONTROLLER_NAMES)}")
     out = check_out_dir(args.out)  # before the run, not after it
     records = [
-        run_scenario(scenario, plant, settings, name, progress=terminal_progress(name)) for name in names
+        run_scenario(scenario, plant, settings, name, progress=interruptible(terminal_progress(name)))
+        for name in names
     ]
     doc = write_outputs(records, out, report=not args.no_report)
     for name, met in doc["controllers"].items():

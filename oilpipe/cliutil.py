@@ -11,9 +11,11 @@ from pathlib import Path
 
 from oilpipe.config import ConfigError
 
-__all__ = ["OneLineParser", "check_out_dir", "terminate_like_interrupt", "terminated_by", "one_line"]
+__all__ = ["OneLineParser", "check_out_dir", "interruptible", "signalled", "terminate_like_interrupt",
+           "terminated_by", "one_line"]
 
 _terminated: list[int] = []
+_interrupted: list[int] = []
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -63,14 +65,46 @@ def _on_sigterm(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+def _on_sigint(signum, frame) -> None:
+    if _interrupted:  # a second one while we clean up: the cleanup goes on
+        return
+    _interrupted.append(signum)
+    raise KeyboardInterrupt
+
+
 def terminate_like_interrupt() -> None:
     """SIGTERM raises KeyboardInterrupt in the main thread, as SIGINT does: ``finally`` blocks run.
 
-    Commands with an event loop of their own (plant, controller) replace it with their loop's handler
-    while they run; each handles both signals alike.
+    SIGINT gets a handler of ours too, not Python's default one: ``asyncio.run`` replaces only the
+    default one, by a handler that cancels its main task, and a cancellation that a library's
+    ``wait_for`` swallows (more likely on a loaded machine) would leave ``oilpipe hil``'s operator
+    client running. KeyboardInterrupt raised in the loop ends it whatever a task does. Commands with
+    an event loop of their own (plant, controller) replace both with their loop's handler while they
+    run; each handles both signals alike.
     """
     if os.name == "posix":
         signal.signal(signal.SIGTERM, _on_sigterm)
+        signal.signal(signal.SIGINT, _on_sigint)
+
+
+def signalled() -> bool:
+    """A SIGINT or SIGTERM has come (whether or not its KeyboardInterrupt got through)."""
+    return bool(_terminated or _interrupted)
+
+
+def interruptible(progress):
+    """``progress`` (or none) for a long pure computation, which also raises KeyboardInterrupt once a
+    signal has come: a signal handler's exception raised while Python runs a ``__del__`` or a callback
+    is printed and dropped ("Exception ignored"), and the run would go on to its end. Checked every cycle,
+    so the command stops within one cycle whatever swallowed the first one."""
+
+    def check(done: int, total: int) -> None:
+        if signalled():
+            raise KeyboardInterrupt
+        if progress is not None:
+            progress(done, total)
+
+    return check
 
 
 def terminated_by() -> int | None:

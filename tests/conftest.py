@@ -124,6 +124,7 @@ TESTS: dict[str, tuple[str, ...]] = {
     "test_campaign::test_judge_counts_the_band_outside_the_event_windows": (UNIT,),
     "test_modbus_tls::test_role_extension_is_read_from_the_certificate": (UNIT,),
     "test_pid_study::test_simc_tuning_from_the_model": (UNIT,),
+    "test_shipped_cli::test_a_swallowed_interrupt_still_stops_a_long_computation": (UNIT,),
     "test_service_files::test_every_kind_of_bad_state_is_refused_in_one_place": (UNIT,),
     "test_service_files::test_moving_aside_never_overwrites_an_earlier_bad_file": (UNIT,),
     # --- slow (the rule above): one case 1 s or more, the cases together 3 s or more, or a shared fixture

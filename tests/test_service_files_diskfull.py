@@ -151,9 +151,15 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
         ready = json.loads(body)
         assert ready["ready"] is False and "historian" in ready["degraded"] and ready["link_up"] is True
         assert http_get(port, "/healthz")[0] == 200  # alive and controlling
-        fill(filler)
-        active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
-        assert active is True and "historian cannot write" in message
+        # The operators' alarm names the historian (with the state save, when that failed last too). Polled,
+        # the filler topped up each time: SQLite can still write a row into a page it freed itself, so on a
+        # loaded machine the alarm may have cleared and come back between two reads.
+        def historian_alarm():
+            fill(filler)
+            active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
+            return message if active is True and "historian cannot write" in message else None
+
+        wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
         assert ctl.alive
         alarm_logs = [json.loads(line) for line in ctl.stderr().splitlines()
                       if line.startswith("{") and '"alarm": "historian"' in line]

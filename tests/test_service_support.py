@@ -410,29 +410,38 @@ def _attack_main(spec: dict) -> dict:
         user, pw = spec["viewer"]
 
         async def one(i: int) -> None:
-            c = client(f"127.0.8.{i % 3 + 1}", timeout=30)
-            await secure(c)
-            c.set_user(user)
-            c.set_password(pw)
+            # The whole sign-in and subscription again on any failure: under the flood (and a loaded
+            # machine) a request may time out after the connect, and a subscriber is one once subscribed.
             for _attempt in range(20):
+                c = client(f"127.0.8.{i % 3 + 1}", timeout=30)
+                await secure(c)
+                c.set_user(user)
+                c.set_password(pw)
                 try:
                     await c.connect()
-                    break
                 except Exception:
                     err("subscriber_connect")
                     await asyncio.sleep(0.5)
-            else:
+                    continue
+                try:
+                    ns = await c.get_namespace_index("urn:oilpipe:controller")
+                    sub = await c.create_subscription(1000, Counter())
+                    nodes = [c.get_node(ua.NodeId(f"Pipeline.{p}", ns)) for p in (
+                        "Flow", "CycleCount", "ControllerTime", "LastCycleMs", "FlowSetpoint", "ControlState",
+                        "Stations.NPS1.SpeedCommand", "Stations.NPS2.SpeedCommand",
+                        "Stations.NPS1.DischargePressure", "Stations.NPS2.DischargePressure",
+                        "Stations.NPS1.SuctionPressure", "Stations.NPS2.SuctionPressure")]
+                    await sub.subscribe_data_change(nodes)
+                    await sub.subscribe_events(c.nodes.server)
+                except Exception:
+                    err("subscriber_subscribe")
+                    with contextlib.suppress(Exception):
+                        await c.disconnect()
+                    await asyncio.sleep(0.5)
+                    continue
+                report["subscribed"] += 1
+                held.append(c)
                 return
-            ns = await c.get_namespace_index("urn:oilpipe:controller")
-            sub = await c.create_subscription(1000, Counter())
-            nodes = [c.get_node(ua.NodeId(f"Pipeline.{p}", ns)) for p in (
-                "Flow", "CycleCount", "ControllerTime", "LastCycleMs", "FlowSetpoint", "ControlState",
-                "Stations.NPS1.SpeedCommand", "Stations.NPS2.SpeedCommand", "Stations.NPS1.DischargePressure",
-                "Stations.NPS2.DischargePressure", "Stations.NPS1.SuctionPressure", "Stations.NPS2.SuctionPressure")]
-            await sub.subscribe_data_change(nodes)
-            await sub.subscribe_events(c.nodes.server)
-            report["subscribed"] += 1
-            held.append(c)
 
         await asyncio.gather(*(one(i) for i in range(spec["subscribers"])), return_exceptions=True)
 

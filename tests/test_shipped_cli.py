@@ -12,6 +12,7 @@ import signal
 import socket
 import sys
 
+import pytest
 from shipped_support import (
     Proc,
     free_port,
@@ -206,3 +207,22 @@ def test_sigterm_to_study_ends_it_like_sigint(tmp_path):
         assert not (tmp_path / "out" / "metrics.json").exists()
     finally:
         study.close()
+
+
+def test_a_swallowed_interrupt_still_stops_a_long_computation(monkeypatch):
+    """A signal whose KeyboardInterrupt a ``__del__`` or a callback dropped still ends the run at the next
+    cycle: the study's progress hook raises it again."""
+    from oilpipe import cliutil
+
+    monkeypatch.setattr(cliutil, "_terminated", [])
+    monkeypatch.setattr(cliutil, "_interrupted", [])
+    seen = []
+    hook = cliutil.interruptible(lambda done, total: seen.append(done))
+    hook(1, 10)
+    try:
+        cliutil._on_sigterm(signal.SIGTERM, None)
+    except KeyboardInterrupt:
+        pass  # dropped, as "Exception ignored in ..." would
+    with pytest.raises(KeyboardInterrupt):
+        hook(2, 10)
+    assert seen == [1] and cliutil.terminated_by() == signal.SIGTERM
