@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import tempfile
 from pathlib import Path
+from typing import NoReturn
 
 import tomli_w
 
@@ -21,12 +23,13 @@ from oilpipe.cliutil import (
     check_out_dir,
     interruptible,
     one_line,
+    signalled,
     terminate_like_interrupt,
     terminated_by,
 )
 from oilpipe.config import ConfigError
 
-__all__ = ["main", "build_parser", "version"]
+__all__ = ["main", "run", "build_parser", "version"]
 
 
 def version() -> str:
@@ -235,5 +238,18 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def run(argv: list[str] | None = None) -> NoReturn:
+    """The console script: exits with main's status, after a signal too."""
+    code = main(argv)
+    if signalled():
+        # Seen on a loaded machine: a SIGTERM landing while the command imports its modules ended the
+        # process with SIGINT's status after main had printed "terminated" and returned 143 (CPython's
+        # exit for a KeyboardInterrupt it counted as unhandled). After a signal the status is main's.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -202,7 +202,8 @@ def test_sigterm_to_study_ends_it_like_sigint(tmp_path):
     try:
         wait_until(lambda: "oilpipe study: started" in study.stderr(), 60, what="the study running")
         study.signal(signal.SIGTERM)
-        assert study.wait(60) == 128 + signal.SIGTERM
+        code = study.wait(60)
+        assert code == 128 + signal.SIGTERM, (code, study.stderr()[-3000:])
         assert "oilpipe study: terminated (SIGTERM)" in study.stderr()
         assert not (tmp_path / "out" / "metrics.json").exists()
     finally:
