@@ -235,6 +235,13 @@ class DispatchSupervisor:
                     self._spawn()
                 continue
             why = None
+            if p is not None and p.poll() is None and (self.channel is None or self.channel.closed):
+                # A dying process closes its channel a moment before its exit status is there (the kernel
+                # closes its files first): wait for that moment, so the alarm says why it went.
+                for _ in range(10):
+                    await asyncio.sleep(0.05)
+                    if p.poll() is not None:
+                        break
             if p is None or p.poll() is not None:
                 code = p.returncode if p is not None else None
                 why = (f"killed by signal {-code}" if code is not None and code < 0 else f"exited with {code}")
