@@ -103,10 +103,8 @@ def test_watchdog_in_real_time_within_the_configured_time(tmp_path):
         while local() != (True, True):
             assert time.monotonic() - stopped < 3.0, "the watchdog never fired"
             time.sleep(0.01)
-        took = time.monotonic() - stopped
-        # Not before the heartbeat has been unchanged for watchdog_cycles cycles (a lower bound: load only
-        # makes it later; the exact expiry is tested on an injected clock in test_shipped_watchdog).
-        assert took >= (PLC.watchdog_cycles - 1) * cycle_wall, took
+        # When it expires exactly is tested on an injected clock (test_shipped_watchdog): a stopwatch here
+        # would start late on a loaded machine and prove nothing either way.
         beat(0.5)
         assert local() == (True, True), "back to remote without a request"
         beat(0.6, request=True)

@@ -95,13 +95,9 @@ def test_hung_controller_hands_the_stations_to_their_watchdog(procs, tmp_path):
     assert http_get(port, "/readyz")[0] == 200
     assert not read_plant(plant.modbus_port)["nps1_local_mode"]
     ctl.signal(signal.SIGSTOP)
-    t0 = time.monotonic()
+    # Its expiry to the scan is tested on an injected clock (test_shipped_watchdog); here: it happens.
     state = wait_until(lambda: (s := read_plant(plant.modbus_port))["nps1_local_mode"] and s["nps2_local_mode"]
                        and s, 5, 0.02, "the stations in local mode")
-    took = time.monotonic() - t0
-    # Not before its time (a lower bound; its expiry to the scan is tested on an injected clock in
-    # test_shipped_watchdog): the stations went local because the heartbeat stopped, not by chance.
-    assert took >= WATCHDOG_WALL_S - 2 * WALL_CYCLE_S, f"watchdog took {took:.2f} s"
     assert state["nps1_mode_request"] == 0  # the PLC released the supervisor's remote request
     time.sleep(1.0)
     ctl.signal(signal.SIGCONT)
