@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from controller.base import OperatingController, ProcessValues
 from controller.lineup import LineupAnalysis
 from controller.lineup_plan import LineupPlanner
+from controller.lineup_trim import ChangeTrim
 from controller.modes import Mode, ModeMachine, Transition
 from controller.mpc.design_model import viscosity_from_balance
 from controller.pid import PidController
@@ -103,7 +104,9 @@ class ControlCore:
         self.validator = Validator(plant.pipeline, settings.validation, dict(ranges or {}), cycle_s)
         self.safety = SafetyLayer(plant, settings.safety, cycle_s)
         self.lineups = LineupAnalysis(plant, settings.split.suction_margin_bar, settings.lineup.pressure_margin_bar)
-        self.planner = LineupPlanner(self.lineups, self.split, settings.lineup)
+        self.planner = LineupPlanner(self.lineups, self.split, settings.lineup, cycle_s)
+        self._trim = ChangeTrim(cycle_s, self.pid.tuning.kc, self.pid.tuning.ti_s, settings.pid.derivative_filter_s)
+        self._trim_for = None  # the change the trim runs for: every change starts it from zero
         self.viscosity_m2_s = plant.pipeline.viscosity_m2_s
         self._nu_samples = 0
         self._restart_pending = False
@@ -254,11 +257,13 @@ class ControlCore:
         unavailable = [names[k] for k in target if k not in self._available]
         if unavailable:
             raise PermissionError(f"{', '.join(unavailable)} cannot run now (tripped or stopped locally)")
-        flow = self.validator.last_good(FLOW_TAG)
+        flow = self.pid.flow_estimate_m3_s
+        if flow is None:
+            flow = self.validator.last_good(FLOW_TAG)
         if flow is None:
             raise PermissionError("no credible flow to plan the change from")
         change = self.planner.start_change(target, flow, self.viscosity_m2_s, t_s, f"applied by {user}",
-                                           self.op.setpoint_m3_s)
+                                           self.op.setpoint_m3_s, self.applied)
         if change is None:
             raise PermissionError(f"{self.planner.name(target)} holds no flow within the limits now "
                                   f"({self.planner.ranges_text(self.viscosity_m2_s)})")
@@ -450,7 +455,7 @@ class ControlCore:
         if mode == Mode.MANUAL:
             return self.op.manual_speeds or applied, "ok", diagnostics
         if self.planner.change is not None:
-            return self._change_step(t_s), "lineup_change", diagnostics
+            return self._change_step(t_s, pv), "lineup_change", diagnostics
         if mode == Mode.AUTO:
             if sick:
                 self._fall_back("pid" if pv.flow_ok else "hold", sick, t_s)
@@ -493,10 +498,19 @@ class ControlCore:
             return out.speeds, out.status, diagnostics
         raise AssertionError(f"unhandled mode {mode}")
 
-    def _change_step(self, t_s: float) -> tuple[float, ...]:
-        """The line-up change in progress: its planned speeds and run commands; the new map when it is done."""
+    def _change_step(self, t_s: float, pv: ProcessValues) -> tuple[float, ...]:
+        """The line-up change in progress: its planned speeds (trimmed on the flow) and run commands; the new
+        map when it is done."""
         planner = self.planner
+        ch = planner.change
         speeds, run = planner.change_speeds(t_s)
+        if ch is not self._trim_for:
+            self._trim_for = ch
+            self._trim.reset()
+            self._trim.retune(self.pid.tuning.kc, self.pid.tuning.ti_s)
+        staying = [k for k in ch.source if k in ch.target and k not in self.lost]
+        speeds = self._trim.step(speeds, ch.flow_at(t_s), pv.flow_m3_s if pv.flow_ok else None, staying,
+                                 self.split.line, self.viscosity_m2_s)
         self.run = tuple(r and k not in self.lost for k, r in enumerate(run))
         if planner.change is not None and planner.change.done(t_s):
             target = planner.finish_change(self.viscosity_m2_s)
@@ -529,8 +543,11 @@ class ControlCore:
         # range only some time after the last change (else two line-ups at their edges hand the line back
         # and forth).
         dwell = self._change_done_t is not None and t_s - self._change_done_t < self.settings.lineup.dwell_s
-        change = self.planner.check(self.op.setpoint_m3_s, self.viscosity_m2_s, available, pv.flow_m3_s, t_s,
-                                    unreachable=unreachable and not dwell)
+        # The change starts from the filtered flow: from one sample, its plan (and the trim to it) started up to
+        # 3 sigma of the meter's noise off the line's flow.
+        flow = self.pid.flow_estimate_m3_s if self.pid.flow_estimate_m3_s is not None else pv.flow_m3_s
+        change = self.planner.check(self.op.setpoint_m3_s, self.viscosity_m2_s, available, flow, t_s,
+                                    unreachable=unreachable and not dwell, speeds_now=self.applied)
         if change is not None:
             # Lost stations may run again once they are free: the change starts them deliberately.
             self.lost -= set(change.target)

@@ -21,6 +21,7 @@ Pure: the control core calls it every cycle.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,12 +56,16 @@ class LineupChange:
     reason: str
     flow_to_m3_s: float
     """Flow at its end (the setpoint, where the target line-up holds it). [m^3/s]"""
+    lead_s: float = 0.0
+    """The first part of the change, before the rises move: a station that starts ramps (at the speed-rate
+    limit) to the speed at which it begins to deliver a rise at this flow; until then the others keep theirs.
+    At most half the change. [s]"""
 
     def flow_at(self, t_s: float) -> float:
         return self.flow_m3_s + self.share(t_s) * (self.flow_to_m3_s - self.flow_m3_s)
 
     def share(self, t_s: float) -> float:
-        return min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0)
+        return min(max((t_s - self.t0_s - self.lead_s) / (self.duration_s - self.lead_s), 0.0), 1.0)
 
     def done(self, t_s: float) -> bool:
         return t_s - self.t0_s >= self.duration_s - 1e-9
@@ -69,8 +74,9 @@ class LineupChange:
 class LineupPlanner:
     """The running line-up, its demand-to-speeds map, the advice, and the change in progress."""
 
-    def __init__(self, analysis: LineupAnalysis, split: SplitMap, settings: LineupSettings):
+    def __init__(self, analysis: LineupAnalysis, split: SplitMap, settings: LineupSettings, cycle_s: float = 2.0):
         self.analysis = analysis
+        self.cycle_s = cycle_s
         self.split = split
         self.settings = settings
         self.names = analysis.names
@@ -162,7 +168,8 @@ class LineupPlanner:
         return rng
 
     def check(self, setpoint_m3_s: float, viscosity_m2_s: float, available: Lineup, flow_m3_s: float,
-              t_s: float, unreachable: bool = False) -> LineupChange | None:
+              t_s: float, unreachable: bool = False,
+              speeds_now: Sequence[float] | None = None) -> LineupChange | None:
         """Each cycle in operation: advise (or, in ``auto`` mode, start) the line-up that holds the setpoint.
 
         ``available`` are the stations that may run (not tripped, not stopped
@@ -187,7 +194,7 @@ class LineupPlanner:
         if best is None or self.settings.mode != "auto":
             return None
         return self.start_change(best, flow_m3_s, viscosity_m2_s, t_s, "setpoint outside the running line-up",
-                                 setpoint_m3_s)
+                                 setpoint_m3_s, speeds_now)
 
     def _best(self, setpoint: float, nu: float, available: Lineup) -> Lineup | None:
         """The line-up that holds the setpoint with the fewest stations started or stopped (more stations
@@ -203,9 +210,12 @@ class LineupPlanner:
         return min(fits)[2] if fits else None
 
     def start_change(self, target: Lineup, flow_m3_s: float, viscosity_m2_s: float, t_s: float,
-                     reason: str, setpoint_m3_s: float | None = None) -> LineupChange | None:
+                     reason: str, setpoint_m3_s: float | None = None,
+                     speeds_now: Sequence[float] | None = None) -> LineupChange | None:
         """Plan the move to ``target``: from the present flow to the setpoint (each clipped into its
-        line-up's range), every station's rise moving linearly between the two steady points."""
+        line-up's range), every station's rise moving linearly between the two steady points. The first
+        point is the running stations' ``speeds_now`` where given (the map's speeds for the flow are only
+        as right as its viscosity: a change started from them stepped the pumps at once)."""
         r_to_range = self.analysis.feasible_range(target, viscosity_m2_s)
         r_from_range = self.range(viscosity_m2_s)
         if r_to_range is None:
@@ -223,13 +233,21 @@ class LineupPlanner:
             return None
         rho = self.analysis.plant.pipeline.density_kg_m3
         curves = [s.pump for s in self.analysis.plant.pipeline.stations]
-        now = self.map.speeds(q0)
+        now = tuple(speeds_now) if speeds_now is not None else self.map.speeds(q0)
         r_from = tuple(station_pressure_rise_pa(n, q0, c, rho) if k in self.lineup else 0.0
                        for k, (n, c) in enumerate(zip(now, curves, strict=True)))
         r_to = tuple(station_pressure_rise_pa(n, q1, c, rho) if k in target else 0.0
                      for k, (n, c) in enumerate(zip(speeds_to, curves, strict=True)))
+        # A station that starts delivers nothing below the speed of zero rise at this flow (its check valve
+        # stays shut): without the lead, the others handed over their share while it was still ramping up
+        # (the flow 15 l/s low for a minute, campaign seed 3, run 193).
+        rate = self.analysis.plant.limits.speed_rate_max_per_cycle
+        starting = [k for k in target if k not in self.lineup]
+        lead = max((math.ceil(speed_for_pressure_rise(0.0, q0, curves[k], rho) / rate) + 1) * self.cycle_s
+                   for k in starting) if starting else 0.0
+        lead = min(lead, 0.5 * self.settings.change_duration_s)
         self.change = LineupChange(self.lineup, target, t_s, self.settings.change_duration_s, q0, r_from, r_to,
-                                   f"{reason}: {self.name()} -> {self.name(target)}", q1)
+                                   f"{reason}: {self.name()} -> {self.name(target)}", q1, lead_s=lead)
         self.advice = None
         return self.change
 

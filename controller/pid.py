@@ -86,6 +86,7 @@ class PidController:
         self._last_filtered: float | None = None
         self._tracked: float | None = None
         """The flow low-passed over TRACKING_FILTER_S: what a take-over starts from, not one noisy sample."""
+        self._tracked_samples = 0
 
     def _filter(self, flow: float) -> float:
         if self._filtered is None:
@@ -93,9 +94,25 @@ class PidController:
         alpha = self.cycle_s / (self.settings.derivative_filter_s + self.cycle_s)
         self._last_filtered = self._filtered
         self._filtered += alpha * (flow - self._filtered)
-        beta = self.cycle_s / (TRACKING_FILTER_S + self.cycle_s)
+        # The first samples averaged, then the low-pass: a filter started at one sample would keep that
+        # sample's noise for tens of seconds.
+        self._tracked_samples += 1
+        beta = max(self.cycle_s / (TRACKING_FILTER_S + self.cycle_s), 1.0 / self._tracked_samples)
         self._tracked = flow if self._tracked is None else self._tracked + beta * (flow - self._tracked)
         return self._filtered
+
+    @property
+    def flow_estimate_m3_s(self) -> float | None:
+        """The meter low-passed over ``TRACKING_FILTER_S`` (its first samples averaged), None before a sample:
+        what a plan starts from, not one noisy sample."""
+        return self._tracked
+
+    @property
+    def settling(self) -> bool:
+        """Fewer than ``settle_samples`` flows averaged since the PID was made: it has never followed the line
+        (a take-over of a running line, a warm restart), and one noisy sample must not set its integrator (at
+        0.011 m3/s of meter noise that moved the flow 15 l/s, outside the band, for a minute)."""
+        return self._tracked_samples < self.settings.settle_samples
 
     def _demand(self, pv: ProcessValues, setpoint: float) -> tuple[float, float]:
         t = self.tuning
@@ -111,6 +128,13 @@ class PidController:
         if not pv.flow_ok:
             # No credible flow: hold the applied speeds and the integrator as they are.
             return ControlOutput(speeds=applied, status="flow_bad", diagnostics={"pid_demand_m3_s": math.nan})
+        if self.settling:
+            # Hold what is applied and follow the flow until the average is worth an integrator.
+            self.track(pv, setpoint_m3_s, applied)
+            speeds = clamp_speeds(applied, applied, self.limits, running=pv.running)
+            return ControlOutput(speeds=speeds, status="ok", diagnostics={
+                "pid_demand_m3_s": math.nan, "pid_settling": True, "setpoint_unreachable": self._unreachable,
+                "target_flow_m3_s": self.split.clip(setpoint_m3_s)})
         demand, error = self._demand(pv, setpoint_m3_s)
         clipped = self.split.clip(demand)
         target = self.split.speeds(clipped)

@@ -47,6 +47,12 @@ class PidSettings(Frozen):
     td_s: float = Field(0.0, ge=0.0, le=600.0, description="derivative time [s]")
     derivative_filter_s: float = Field(4.0, gt=0.0, le=600.0, description="measurement filter for D [s]")
     tracking_time_s: float | None = Field(None, gt=0.0, le=36000.0, description="anti-windup Tt [s], None: Ti")
+    settle_samples: int = Field(
+        10, ge=0, le=10000,
+        description="a PID that takes command without having followed the flow (a take-over, a warm restart) "
+                    "averages this many samples of the meter before it moves the pumps; it holds the applied "
+                    "speeds meanwhile [samples]",
+    )
 
 
 class StartupSettings(Frozen):

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from asyncua import Client, ua
 from asyncua.crypto import cert_gen, security_policies
+from asyncua.ua.uaerrors import UaError, UaStatusCodeError
 from cryptography import x509
 from cryptography.hazmat.primitives.serialization import Encoding
 from cryptography.x509.oid import ExtendedKeyUsageOID
@@ -266,6 +267,18 @@ async def connect(rig: Rig, user: str | None, password: str | None = None, *,
         client.set_password(password if password is not None else PASSWORDS[user])
     await client.connect()
     return client
+
+
+async def sign_in_outcome(coro) -> int | str:
+    """The status code (or error text) a refused connection ends with, or "signed in" (then disconnected)."""
+    try:
+        client = await coro
+    except UaStatusCodeError as exc:
+        return exc.code
+    except (TimeoutError, UaError, OSError) as exc:
+        return type(exc).__name__
+    await client.disconnect()
+    return "signed in"
 
 
 async def pipeline_node(client: Client, path: str):

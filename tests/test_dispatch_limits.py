@@ -19,7 +19,7 @@ import time
 import pytest
 from asyncua import ua
 from asyncua.ua.uaerrors import UaError, UaStatusCodeError
-from test_dispatch_harness import PASSWORDS, Rig, connect, pipeline_node
+from test_dispatch_harness import PASSWORDS, Rig, connect, pipeline_node, sign_in_outcome
 
 from controller.service.telemetry import HttpLimits, MetricsView, ServiceMetrics, TelemetryServer
 
@@ -132,17 +132,6 @@ async def _until(pred, timeout_s: float = 30.0) -> None:
         await asyncio.sleep(0.02)
 
 
-async def refused(coro) -> int | str:
-    try:
-        client = await coro
-    except UaStatusCodeError as exc:
-        return exc.code
-    except (TimeoutError, UaError, OSError) as exc:
-        return type(exc).__name__
-    await client.disconnect()
-    return "signed in"
-
-
 def test_failed_logins_per_address_and_per_name_hashing_off_the_loop(tmp_path):
     security = {"max_failed_logins_per_address": 3, "address_lockout_s": 600.0, "max_failed_logins": 3,
                 "lockout_s": 600.0}
@@ -153,19 +142,19 @@ def test_failed_logins_per_address_and_per_name_hashing_off_the_loop(tmp_path):
         try:
             # Made-up names, a new one each time, from one address: the address is locked out after 3 ...
             for i in range(3):
-                assert await refused(connect(rig, f"nobody{i}", "whatever-1", source="127.0.1.1")) \
+                assert await sign_in_outcome(connect(rig, f"nobody{i}", "whatever-1", source="127.0.1.1")) \
                     == S.BadUserAccessDenied
             # ... even for a real user with the right password, while another address is not.
-            assert await refused(connect(rig, "otto", source="127.0.1.1")) == S.BadUserAccessDenied
+            assert await sign_in_outcome(connect(rig, "otto", source="127.0.1.1")) == S.BadUserAccessDenied
             assert st.logins.get("address_locked", 0) >= 1
-            assert await refused(connect(rig, "otto", source="127.0.1.2")) == "signed in"
+            assert await sign_in_outcome(connect(rig, "otto", source="127.0.1.2")) == "signed in"
 
             # A made-up name is locked out like a real one (from three addresses: each stays under its limit).
             for k in range(3):
-                assert await refused(connect(rig, "mallory", "guess-guess", source=f"127.0.2.{k + 1}")) \
+                assert await sign_in_outcome(connect(rig, "mallory", "guess-guess", source=f"127.0.2.{k + 1}")) \
                     == S.BadUserAccessDenied
             assert store.locked("mallory") > 0
-            assert await refused(connect(rig, "mallory", "guess-guess", source="127.0.2.9")) \
+            assert await sign_in_outcome(connect(rig, "mallory", "guess-guess", source="127.0.2.9")) \
                 == S.BadUserAccessDenied
             assert st.logins.get("user_locked", 0) >= 1
 

@@ -9,21 +9,16 @@ import pytest
 from asyncua import Client, ua
 from asyncua.crypto import security_policies
 from asyncua.ua.uaerrors import UaError, UaStatusCodeError
-from test_dispatch_harness import Rig, connect, pipeline_node
+from test_dispatch_harness import Rig, connect, pipeline_node, sign_in_outcome
 
 S = ua.StatusCodes
 
 
 async def refused(coro) -> int | str:
-    """The status code (or error text) a refused connection or request ends with."""
-    try:
-        client = await coro
-    except UaStatusCodeError as exc:
-        return exc.code
-    except (TimeoutError, UaError, OSError) as exc:
-        return type(exc).__name__
-    await client.disconnect()
-    raise AssertionError("expected a refusal")
+    """The status code (or error text) a refused connection ends with."""
+    outcome = await sign_in_outcome(coro)
+    assert outcome != "signed in", "expected a refusal"
+    return outcome
 
 
 async def none_session(url: str, user: str | None, password: str | None) -> Client:

@@ -231,3 +231,66 @@ def test_two_station_intervals_agree_with_the_linear_program():
                 assert pair[0] == pytest.approx(lp[0], abs=1e-6), (nu, q)
                 checked += 1
     assert checked >= 60
+
+
+def test_a_change_that_starts_a_station_waits_for_its_rise_and_starts_from_the_applied_speeds(analysis):
+    """A station that starts delivers no rise below its zero-rise speed at the flow: the plan keeps the others'
+    rises until it can (the lead), and it starts from the speeds applied, not from the map's for the flow."""
+    from controller.lineup_plan import LineupPlanner
+    from controller.split import SplitMap
+    from oilpipe.hydraulics.pump import speed_for_pressure_rise
+
+    nu = _bucket(7e-6)
+    planner = LineupPlanner(analysis, SplitMap(PLANT), SETTINGS.lineup, cycle_s=2.0)
+    assert planner.after_stop(HEAD, nu) is not None
+    applied = (0.9, 0.0)  # a little off the map's speed for the flow: the map's viscosity is not the oil's
+    flow = steady_flow(LINE, applied, nu)
+    ch = planner.start_change(BOTH, flow, nu, 100.0, "test", 0.52, speeds_now=applied)
+    assert ch is not None
+    rho = PLANT.pipeline.density_kg_m3
+    zero_rise = speed_for_pressure_rise(0.0, flow, PLANT.pipeline.stations[1].pump, rho)
+    assert ch.lead_s >= zero_rise / LIM.speed_rate_max_per_cycle * 2.0
+    for t in np.arange(100.0, 100.0 + ch.lead_s, 2.0):
+        speeds, run = planner.change_speeds(float(t))
+        assert speeds[0] == pytest.approx(applied[0], abs=1e-6)  # NPS-1 holds its rise through the lead
+        assert run == (True, True)
+    assert planner.change_speeds(100.0 + ch.lead_s + 30.0)[0][0] < applied[0] - 1e-3  # then hands over
+    # The lead is part of the change, which takes what it is configured to.
+    assert ch.duration_s == SETTINGS.lineup.change_duration_s and ch.lead_s <= 0.5 * ch.duration_s
+    assert not ch.done(100.0 + ch.duration_s - 2.0) and ch.done(100.0 + ch.duration_s)
+
+
+def test_the_change_trim_closes_on_the_flow_and_is_bounded():
+    from controller.lineup_trim import ChangeTrim
+
+    trim = ChangeTrim(2.0, kc=0.9, ti_s=30.0, filter_s=4.0, max_speed_trim=0.05)
+    planned = (0.85, 0.45)
+    # The flow 10 l/s short of the plan: the staying station speeds up, more with every cycle (integral).
+    first = trim.step(planned, 0.52, 0.51, [0], LINE, 5e-6)
+    later = [trim.step(planned, 0.52, 0.51, [0], LINE, 5e-6) for _ in range(5)][-1]
+    assert first[1] == later[1] == 0.45  # only the staying station is trimmed
+    assert planned[0] < first[0] < later[0]
+    # A bad meter holds the trim as it is.
+    assert trim.step(planned, 0.52, None, [0], LINE, 5e-6) == pytest.approx(later)
+    # Far short for long: never more than its bound.
+    for _ in range(500):
+        out = trim.step(planned, 0.60, 0.40, [0], LINE, 5e-6)
+    assert out[0] == pytest.approx(planned[0] + 0.05)
+    trim.reset()
+    assert trim.step(planned, 0.52, 0.52, [0], LINE, 5e-6) == pytest.approx(planned)
+
+
+@pytest.mark.parametrize("controller", ["mpc", "pid"])
+def test_a_change_at_the_edge_of_both_ranges_keeps_the_flow_in_the_band(controller):
+    """Campaign seed 3, run 193 (6.98e-6 m2/s, 0.517 m3/s at the top of NPS-1's range, meter noise
+    0.0104 m3/s): the change back to both stations took the flow 15 l/s under the setpoint for a minute,
+    its plan started from one sample of the meter, handed NPS-1's rise over while NPS-2 was still ramping
+    and ran open loop."""
+    from oilpipe.campaign import judge, sample_scenario
+
+    sc = sample_scenario(3, 193)
+    rec = run_scenario(sc, PLANT, _settings("auto"), controller)
+    assert any("line-up change done: running on NPS1+NPS2" in tr["reason"] for tr in rec.transitions)
+    verdict = judge(sc, rec, evaluate(rec), feasible=True)
+    assert verdict["limit_violation_cycles"] == 0
+    assert verdict["outside_band_quiet_s"] == 0.0, verdict

@@ -5,6 +5,7 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from controller.pid import simc_tuning
@@ -108,3 +109,44 @@ def test_cli_reports_bad_input_clearly(tmp_path):
         capture_output=True, text=True, timeout=60,
     )
     assert proc.returncode == 2 and "fuzzy" in proc.stderr
+
+
+def _pv(flow: float, speeds: tuple[float, float]):
+    from controller.base import ProcessValues
+
+    return ProcessValues(t_s=0.0, flow_m3_s=flow, speeds=speeds, suction_bar=(1.0, 10.0), discharge_bar=(30.0, 30.0))
+
+
+@pytest.mark.unit
+def test_a_pid_that_never_followed_the_flow_averages_before_it_moves_the_pumps():
+    """Campaign seed 2, runs 22 and 65: a take-over of a running line at 0.011 m3/s of meter noise set the
+    integrator from the first sample (2.3 sigma low) and held the flow 15 l/s off the setpoint for a minute.
+    Now the applied speeds are held for ``settle_samples`` cycles and the integrator starts from their mean."""
+    from controller.pid import PidController
+    from controller.safety import SpeedLimits
+
+    plant = PlantConfig()
+    split = SplitMap(plant)
+    settings = PidSettings(settle_samples=10)
+    sp = 0.55
+    applied = split.speeds(sp)
+    true_flow = split.flow_for_speeds(applied)
+    rng = np.random.default_rng(5)
+    flows = [true_flow - 0.03, *(true_flow + 0.011 * rng.standard_normal(9)), true_flow]
+    pid = PidController(split, settings, SpeedLimits(plant, 2.0), sp)
+    outs = [pid.step(_pv(q, applied), sp, applied) for q in flows]
+    # Ten cycles: the applied speeds, flagged as settling; then the PID acts.
+    assert all(o.speeds == pytest.approx(applied) and o.diagnostics["pid_settling"] for o in outs[:10])
+    assert "pid_settling" not in outs[10].diagnostics
+    # The integrator started from the ten samples' mean, not from the outlier: with the last sample at the
+    # true flow, the demand is the applied one within the mean's own noise (kc * 3 sigma / sqrt(10)).
+    demand = outs[10].diagnostics["pid_demand_m3_s"]
+    kc = pid.tuning.kc
+    mean = float(np.mean(flows[:10]))
+    assert demand == pytest.approx(split.flow_for_speeds(applied) + kc * (mean - true_flow), abs=1e-9)
+    assert abs(demand - true_flow) < kc * 3 * 0.011 / math.sqrt(10)
+    # One sample would have left kc * 0.03 in the integrator: the flow read low, the pumps slowed.
+    one = PidController(split, PidSettings(settle_samples=0), SpeedLimits(plant, 2.0), sp)
+    one.track(_pv(flows[0], applied), sp, applied)
+    first = one.step(_pv(true_flow, applied), sp, applied).diagnostics["pid_demand_m3_s"]
+    assert first - true_flow == pytest.approx(-kc * 0.03, rel=0.05)
