@@ -133,7 +133,13 @@ def test_every_attack_at_once_leaves_the_cycle_alone(procs, tmp_path):
     # The dispatch process counted what it refused.
     _, text = http_get(ctl.info["metrics"]["port"], "/metrics")
     assert metric(text, 'oilpipe_dispatch_connections_refused_total{reason="junk"}') >= 1
-    assert metric(text, 'oilpipe_dispatch_logins_total{outcome="address_locked"}') >= 1
+    # Every refused sign-in counted by its outcome. Which outcome depends on the machine's load: a hash pool
+    # that keeps up counts "failed" until the address locks out; a loaded one refuses "busy", which is no
+    # failure of the password and locks nothing (the lockouts themselves: tests/test_dispatch_limits.py).
+    logins = {line.split('"')[1]: float(line.split()[1]) for line in text.splitlines()
+              if line.startswith('oilpipe_dispatch_logins_total{outcome="')}
+    assert set(logins) <= {"ok", "failed", "user_locked", "address_locked", "busy"}, logins
+    assert sum(v for k, v in logins.items() if k != "ok") >= 1, logins
     ctl.signal(signal.SIGTERM)
     assert ctl.wait(30) == 0
 
