@@ -23,6 +23,7 @@ Needs root, ``ip`` (iproute2) and ``nft`` (nftables; ``.ci/run`` installs it).
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import socket
@@ -77,8 +78,20 @@ def heal() -> None:
     nft("flush table inet partition\n")
 
 
+def _remove_stale_namespaces() -> None:
+    """Namespaces of a run that was killed (its pid gone): their veth pair holds the same addresses, and
+    the next run's controller could not reach its plant (found after a loaded series was stopped)."""
+    listing = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    for line in listing.splitlines():
+        name = line.split()[0] if line.split() else ""
+        pid = name.rsplit("-", 1)[-1]
+        if name.startswith("oilpipe-part-") and name != NS and pid.isdigit() and not os.path.exists(f"/proc/{pid}"):
+            subprocess.run(["ip", "netns", "del", name], capture_output=True)
+
+
 @pytest.fixture
 def netns():
+    _remove_stale_namespaces()
     subprocess.run(["ip", "netns", "del", NS], capture_output=True)
     sh("ip", "netns", "add", NS)
     try:
@@ -100,9 +113,13 @@ def netns():
 
 
 def _metric(port: int, name: str) -> float:
-    """The sum of every sample of one metric of the controller's /metrics page."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as resp:
-        text = resp.read().decode()
+    """The sum of every sample of one metric of the controller's /metrics page; -inf if the page could not
+    be read this time (a loaded run once had a read reset while the service started), so a wait polls on."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as resp:
+            text = resp.read().decode()
+    except OSError:
+        return -math.inf
     return sum(float(line.split()[-1]) for line in text.splitlines()
                if line.startswith(name + " ") or line.startswith(name + "{"))
 
@@ -148,7 +165,8 @@ def test_a_partition_lets_no_stale_frame_through_and_control_resumes(netns, tmp_
         loss(30)
         wait_until(lambda: _metric(mport, "oilpipe_controller_link_failures_total") >= 1, 120.0,
                    what="a request lost on the lossy link")
-        cycles_before = _metric(mport, cycles)
+        cycles_before = wait_until(lambda: v if (v := _metric(mport, cycles)) > 0 else None, 30.0,
+                                   what="the cycle count")
         partition()
         old_heartbeat = 1  # older than anything the controller writes after the heal
         straggler.sendall(_heartbeat_write(old_heartbeat, 4242))
