@@ -108,11 +108,14 @@ class ControlCore:
         self._trim = ChangeTrim(cycle_s, self.pid.tuning.kc, self.pid.tuning.ti_s, settings.pid.derivative_filter_s)
         self._trim_for = None  # the change the trim runs for: every change starts it from zero
         self.viscosity_m2_s = plant.pipeline.viscosity_m2_s
-        self._nu_samples = 0
-        self._restart_pending = False
-        """Steady samples in the viscosity estimate: its first ones are averaged, then low-passed."""
-        self._change_done_t: float | None = None
         """The line's viscosity from the steady balance of the reconciled flow and the speeds. [m^2/s]"""
+        self._nu_samples = 0
+        """Steady samples in the viscosity estimate: its first ones are averaged, then low-passed."""
+        self._restart_pending = False
+        self._change_done_t: float | None = None
+        self._command_since_t: float | None = None
+        """When the controller in command took command (a take-over, a handover)."""
+        self._last_in_command: OperatingController | None = None
         self.modes = ModeMachine()
         self.op = _OperatorState(setpoint_m3_s=setpoint_m3_s)
         self.applied: tuple[float, ...] = (0.0, 0.0)
@@ -345,6 +348,9 @@ class ControlCore:
             log.exception("controller fault at t=%.1f s", t_s)
             self._fall_back("hold", f"controller exception: {exc}", t_s)
             proposal, status = self.applied, "controller_exception"
+        if self._in_command is not self._last_in_command:
+            self._last_in_command = self._in_command
+            self._command_since_t = t_s
         mode = self.modes.mode
         allow_low = mode in (Mode.STARTING, Mode.STOPPING, Mode.STOPPED) or self.planner.change is not None
         # Range, rate and the pressure-rate share first, then the model's envelope: the last word.
@@ -542,7 +548,11 @@ class ControlCore:
         # A change follows a setpoint outside the range at once; a controller that cannot reach it inside the
         # range only some time after the last change (else two line-ups at their edges hand the line back
         # and forth).
-        dwell = self._change_done_t is not None and t_s - self._change_done_t < self.settings.lineup.dwell_s
+        # The same after a take-over: a controller's model of the line is only as good as what it has learned
+        # on it (an MPC 26 s after taking over a running line called 0.529 m3/s out of reach of both stations,
+        # whose range was 0.522-0.676, and moved the line onto NPS-1 alone: campaign seed 2, run 100).
+        window = self.settings.lineup.dwell_s
+        dwell = any(t0 is not None and t_s - t0 < window for t0 in (self._change_done_t, self._command_since_t))
         # The change starts from the filtered flow: from one sample, its plan (and the trim to it) started up to
         # 3 sigma of the meter's noise off the line's flow.
         flow = self.pid.flow_estimate_m3_s if self.pid.flow_estimate_m3_s is not None else pv.flow_m3_s

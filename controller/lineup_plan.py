@@ -246,7 +246,20 @@ class LineupPlanner:
         lead = max((math.ceil(speed_for_pressure_rise(0.0, q0, curves[k], rho) / rate) + 1) * self.cycle_s
                    for k in starting) if starting else 0.0
         lead = min(lead, 0.5 * self.settings.change_duration_s)
-        self.change = LineupChange(self.lineup, target, t_s, self.settings.change_duration_s, q0, r_from, r_to,
+        # A whole station's rise is handed over in change_duration_s; where stations only stop, a smaller share
+        # at the same rate, in less, never under half of it (NPS-2 near its speed floor handed its few bar over
+        # as slowly as a full station's, and the flow moved to the new setpoint as slowly with it: campaign
+        # seed 2, run 3). A station that starts takes the whole of it: it ramps from rest at the drives' rate.
+        full = self.settings.change_duration_s
+        duration = full
+        if not starting:
+            whole = max(station_pressure_rise_pa(self.analysis.plant.pipeline.stations[k].speed_max, q0, curves[k],
+                                                 rho) for k in self.lineup)
+            moved = max(abs(b - a) for a, b in zip(r_from, r_to, strict=True))
+            if whole > 0.0:
+                duration = min(full, max(full * moved / whole, 0.5 * full))
+                duration = math.ceil(duration / self.cycle_s - 1e-9) * self.cycle_s
+        self.change = LineupChange(self.lineup, target, t_s, duration, q0, r_from, r_to,
                                    f"{reason}: {self.name()} -> {self.name(target)}", q1, lead_s=lead)
         self.advice = None
         return self.change

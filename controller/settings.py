@@ -164,7 +164,8 @@ class LineupSettings(Frozen):
     )
     change_duration_s: float = Field(
         120.0, gt=0.0, le=7200.0,
-        description="a station takes its share (or hands it over) over this, the flow moving to the setpoint [s]",
+        description="a station takes its share over this, the flow moving to the setpoint; stations that only "
+                    "stop hand theirs over in the share of it their rise is of a whole station's, at least half [s]",
     )
     outside_cycles: int = Field(
         5, ge=1, le=100000, description="the setpoint outside the running line-up's range this long first [cycles]"
@@ -172,8 +173,8 @@ class LineupSettings(Frozen):
     tolerance_m3_s: float = Field(0.002, ge=0.0, le=1.0, description="... by more than this [m^3/s]")
     dwell_s: float = Field(
         600.0, ge=0.0, le=86400.0,
-        description="after a change, a setpoint the controller cannot reach inside the range starts no new "
-                    "change for this long (a setpoint outside the range does) [s]",
+        description="after a change, or after the controller in command took command, a setpoint it cannot "
+                    "reach inside the range starts no new change for this long (one outside the range does) [s]",
     )
     pressure_margin_bar: float = Field(
         0.3, ge=0.0, le=50.0, description="margin below P_max and dP max in a line-up's feasible range [bar]"

@@ -260,6 +260,33 @@ def test_a_change_that_starts_a_station_waits_for_its_rise_and_starts_from_the_a
     assert not ch.done(100.0 + ch.duration_s - 2.0) and ch.done(100.0 + ch.duration_s)
 
 
+def test_a_change_that_only_stops_a_station_takes_the_share_of_the_time_its_rise_is(analysis):
+    """A whole station's rise is handed over in change_duration_s; NPS-2 near its speed floor hands its few
+    bar over in less, never under half of it; more rise to hand over, more time (campaign seed 2, run 3)."""
+    from controller.lineup_plan import LineupPlanner
+    from controller.split import SplitMap
+
+    nu = _bucket(4e-6)
+    full = SETTINGS.lineup.change_duration_s
+    both = analysis.feasible_range(BOTH, nu)
+    q = both.flow_min_m3_s + 0.002
+    durations = []
+    # On the map's split NPS-2 carries a few bar there; with NPS-1 slowed and NPS-2 fast, most of the rise.
+    for speeds in (analysis.point(BOTH, q, nu), (0.6, 0.97)):
+        planner = LineupPlanner(analysis, SplitMap(PLANT), SETTINGS.lineup, cycle_s=2.0)
+        ch = planner.start_change(HEAD, q, nu, 100.0, "test", 0.46, speeds_now=speeds)
+        assert ch is not None and ch.lead_s == 0.0
+        assert 0.5 * full <= ch.duration_s < full
+        assert ch.duration_s % 2.0 == pytest.approx(0.0)
+        assert not ch.done(100.0 + ch.duration_s - 2.0) and ch.done(100.0 + ch.duration_s)
+        # The plan ends on NPS-1 alone at the new setpoint.
+        end, run = planner.change_speeds(100.0 + ch.duration_s)
+        assert run == (True, False) and end[1] == 0.0
+        assert steady_flow(LINE, end, nu) == pytest.approx(ch.flow_to_m3_s, rel=5e-3)
+        durations.append(ch.duration_s)
+    assert durations[0] == 0.5 * full < durations[1]
+
+
 def test_the_change_trim_closes_on_the_flow_and_is_bounded():
     from controller.lineup_trim import ChangeTrim
 
@@ -285,12 +312,20 @@ def test_a_change_at_the_edge_of_both_ranges_keeps_the_flow_in_the_band(controll
     """Campaign seed 3, run 193 (6.98e-6 m2/s, 0.517 m3/s at the top of NPS-1's range, meter noise
     0.0104 m3/s): the change back to both stations took the flow 15 l/s under the setpoint for a minute,
     its plan started from one sample of the meter, handed NPS-1's rise over while NPS-2 was still ramping
-    and ran open loop."""
+    and ran open loop. The PID calls the setpoint out of reach of both stations after 10 min and runs the
+    change both ways; the MPC holds it on both (its report in the first minute after taking over starts
+    no change: a controller's model is only as good as what it has learned of the line)."""
     from oilpipe.campaign import judge, sample_scenario
 
     sc = sample_scenario(3, 193)
     rec = run_scenario(sc, PLANT, _settings("auto"), controller)
-    assert any("line-up change done: running on NPS1+NPS2" in tr["reason"] for tr in rec.transitions)
+    changed_back = any("line-up change done: running on NPS1+NPS2" in tr["reason"] for tr in rec.transitions)
+    assert changed_back == (controller == "pid")
+    if controller == "mpc":
+        # It did call the setpoint out of reach while it learned the line; that started no change.
+        first_minute = [r["status"] for r in rec.rows if r["t_s"] <= 60.0]
+        assert "setpoint_unreachable" in first_minute
+        assert not any("line-up change" in tr["reason"] for tr in rec.transitions)
     verdict = judge(sc, rec, evaluate(rec), feasible=True)
     assert verdict["limit_violation_cycles"] == 0
     assert verdict["outside_band_quiet_s"] == 0.0, verdict
