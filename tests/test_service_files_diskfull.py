@@ -153,13 +153,22 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
         assert http_get(port, "/healthz")[0] == 200  # alive and controlling
         # The operators' alarm names the historian (with the state save, when that failed last too). Polled,
         # the filler topped up each time: SQLite can still write a row into a page it freed itself, so on a
-        # loaded machine the alarm may have cleared and come back between two reads.
+        # loaded machine the alarm may have cleared and come back between two reads; and a flush that wrote
+        # a chunk and then ran out of its time budget leaves the historian "catching up" with rows waiting
+        # (the alarm active, the message the backlog's; a loaded run read only that one for 60 s).
+        seen = []
+
         def historian_alarm():
             fill(filler)
             active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
-            return message if active is True and "historian cannot write" in message else None
+            seen.append((active, message))
+            named = message.startswith(("historian cannot write", "historian catching up"))
+            return message if active is True and named else None
 
-        wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
+        try:
+            wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; read {len(seen)} times, the last: {seen[-3:]}") from None
         assert ctl.alive
         alarm_logs = [json.loads(line) for line in ctl.stderr().splitlines()
                       if line.startswith("{") and '"alarm": "historian"' in line]
