@@ -136,6 +136,24 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
         text = wait_until(full(lambda t: metric(t, "oilpipe_controller_historian_ok") == 0.0), 60, 0.05,
                           "the historian failing on the full disk")
         cycles_at_fault = metric(text, "oilpipe_controller_cycles_total")
+        # The operators' alarm names the historian (with the state save, when that failed last too), read while
+        # the historian is failing: SQLite can write again into space of its own (the write-ahead log, or pages
+        # it freed), so on a loaded machine the historian was found writing again, and the alarm rightly
+        # naming only the state save, for the last 60 s of the full disk (a loaded run read it 214 times).
+        # The filler is topped up before each read.
+        seen = []
+
+        def historian_alarm():
+            fill(filler)
+            active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
+            seen.append((active, message))
+            named = message.startswith(("historian cannot write", "historian catching up"))
+            return message if active is True and named else None
+
+        try:
+            wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; read {len(seen)} times, the last: {seen[-3:]}") from None
         # Control goes on: cycles keep coming, the plant keeps being stepped, the backlog overflows.
         text = wait_until(full(lambda t: metric(t, "oilpipe_controller_historian_dropped_rows_total") >= 30
                                and metric(t, "oilpipe_controller_cycles_total") >= cycles_at_fault + 100
@@ -151,24 +169,6 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
         ready = json.loads(body)
         assert ready["ready"] is False and "historian" in ready["degraded"] and ready["link_up"] is True
         assert http_get(port, "/healthz")[0] == 200  # alive and controlling
-        # The operators' alarm names the historian (with the state save, when that failed last too). Polled,
-        # the filler topped up each time: SQLite can still write a row into a page it freed itself, so on a
-        # loaded machine the alarm may have cleared and come back between two reads; and a flush that wrote
-        # a chunk and then ran out of its time budget leaves the historian "catching up" with rows waiting
-        # (the alarm active, the message the backlog's; a loaded run read only that one for 60 s).
-        seen = []
-
-        def historian_alarm():
-            fill(filler)
-            active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
-            seen.append((active, message))
-            named = message.startswith(("historian cannot write", "historian catching up"))
-            return message if active is True and named else None
-
-        try:
-            wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
-        except AssertionError as exc:
-            raise AssertionError(f"{exc}; read {len(seen)} times, the last: {seen[-3:]}") from None
         assert ctl.alive
         alarm_logs = [json.loads(line) for line in ctl.stderr().splitlines()
                       if line.startswith("{") and '"alarm": "historian"' in line]
