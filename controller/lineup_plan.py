@@ -12,8 +12,9 @@ whole line, a :class:`controller.lineup.LineupMap` for any other):
   "auto"``, changed to: :meth:`check`;
 * a change moves the rises at constant flow: the stations that stop hand
   their share to the others, the ones that start take theirs, over
-  ``change_duration_s`` (the rate limits and the safety layer still act on
-  every step): :meth:`change_speeds`.
+  ``change_duration_s`` (a change that only stops stations over the share of
+  it their rise is of a whole station's, at least half; the rate limits and
+  the safety layer still act on every step): :meth:`change_speeds`.
 
 Pure: the control core calls it every cycle.
 """

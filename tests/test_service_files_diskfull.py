@@ -147,8 +147,7 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
             fill(filler)
             active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
             seen.append((active, message))
-            named = message.startswith(("historian cannot write", "historian catching up"))
-            return message if active is True and named else None
+            return message if active is True and "historian cannot write" in message else None
 
         try:
             wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
