@@ -111,6 +111,27 @@ def test_alarm_book_states_and_acknowledge():
     assert book.acknowledge("B", None, "otto") == "unknown"
 
 
+def test_a_new_cause_of_an_active_alarm_is_a_new_event_fresher_numbers_are_not():
+    """The warm-restart state failed first, then the historian too: the operators' condition must name the
+    historian (its Message is the last event's), and the new cause needs a new acknowledgement."""
+    book = AlarmBook(["HistorianFault"])
+    state_only = Verdict(True, 700, "state cannot be saved", cause="state")
+    assert book.update({"HistorianFault": state_only}, 1.0) == ["HistorianFault"]
+    s = book.states["HistorianFault"]
+    assert book.acknowledge("HistorianFault", s.new_event(), "otto") == "ok"
+    assert book.update({"HistorianFault": state_only}, 2.0) == []
+    both = Verdict(True, 700, "historian cannot write: 3 rows waiting; state cannot be saved", cause="historian+state")
+    assert book.update({"HistorianFault": both}, 3.0) == ["HistorianFault"]
+    assert s.message.startswith("historian cannot write") and not s.acked
+    fresher = Verdict(True, 700, "historian cannot write: 9 rows waiting; state cannot be saved",
+                      cause="historian+state")
+    assert book.update({"HistorianFault": fresher}, 4.0) == []  # the backlog's count is no new event
+    assert s.message.startswith("historian cannot write: 9")
+    assert book.update({"HistorianFault": state_only}, 5.0) == ["HistorianFault"]  # the historian writes again
+    assert book.update({"HistorianFault": Verdict(False)}, 6.0) == ["HistorianFault"]
+    assert s.cause == ""
+
+
 def test_limit_alarm_levels_with_hysteresis():
     d = AlarmDef("X", "p", "limit", "process", "", {"HighLimit": 38.0, "HighHighLimit": 40.0})
     assert not _high(37.9, d, "", "p", "bar").active

@@ -20,6 +20,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 
 import pytest
 from asyncua import Client, ua
@@ -94,6 +95,51 @@ async def read_alarm(endpoint: str, name: str) -> tuple[bool, str]:
         return active, message.Text if isinstance(message, ua.LocalizedText) else message
 
 
+class HistorianFaultEvents:
+    """The HistorianFault condition's events, on a subscription of its own thread for the test's span.
+
+    The condition's Message is that of its last event, and the historian may fail for a few cycles only
+    (SQLite writes again into space of its own: the write-ahead log, pages it freed), so polling the
+    Message can miss it on a loaded machine; the events cannot be missed.
+    """
+
+    def __init__(self, endpoint: str):
+        self.events: list[tuple[bool, str]] = []
+        self.error: BaseException | None = None
+        self._ready, self._stop = threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self._main, args=(endpoint,), daemon=True)
+
+    def event_notification(self, event) -> None:
+        if getattr(event, "ConditionName", None) == "HistorianFault":
+            self.events.append((bool(getattr(event, "ActiveState/Id")), event.Message.Text))
+
+    def _main(self, endpoint: str) -> None:
+        try:
+            asyncio.run(self._run(endpoint))
+        except BaseException as exc:  # noqa: BLE001 - handed to the test
+            self.error = exc
+            self._ready.set()
+
+    async def _run(self, endpoint: str) -> None:
+        async with Client(endpoint, timeout=10) as client:
+            sub = await client.create_subscription(50, self)
+            await sub.subscribe_events(client.nodes.server, ua.ObjectIds.OffNormalAlarmType)
+            self._ready.set()
+            while not self._stop.is_set():
+                await asyncio.sleep(0.05)
+
+    def __enter__(self):
+        self._thread.start()
+        assert self._ready.wait(60), "no event subscription within 60 s"
+        if self.error is not None:
+            raise AssertionError(f"event subscription failed: {self.error!r}")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(30)
+
+
 def dispatch_toml(tmp, endpoint: str):
     pki = tmp / "pki"
     ensure_server_certificate(pki / "trusted" / "client.der", tmp / "client_key.pem", "urn:test:client", "127.0.0.1")
@@ -133,26 +179,18 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
                 return text if predicate(text) else None
             return check
 
-        text = wait_until(full(lambda t: metric(t, "oilpipe_controller_historian_ok") == 0.0), 60, 0.05,
-                          "the historian failing on the full disk")
-        cycles_at_fault = metric(text, "oilpipe_controller_cycles_total")
-        # The operators' alarm names the historian (with the state save, when that failed last too), read while
-        # the historian is failing: SQLite can write again into space of its own (the write-ahead log, or pages
-        # it freed), so on a loaded machine the historian was found writing again, and the alarm rightly
-        # naming only the state save, for the last 60 s of the full disk (a loaded run read it 214 times).
-        # The filler is topped up before each read.
-        seen = []
-
-        def historian_alarm():
-            fill(filler)
-            active, message = asyncio.run(read_alarm(endpoint, "HistorianFault"))
-            seen.append((active, message))
-            return message if active is True and "historian cannot write" in message else None
-
-        try:
-            wait_until(historian_alarm, 60, 0.2, "HistorianFault naming the historian")
-        except AssertionError as exc:
-            raise AssertionError(f"{exc}; read {len(seen)} times, the last: {seen[-3:]}") from None
+        with HistorianFaultEvents(endpoint) as alarms:
+            text = wait_until(full(lambda t: metric(t, "oilpipe_controller_historian_ok") == 0.0), 60, 0.05,
+                              "the historian failing on the full disk")
+            cycles_at_fault = metric(text, "oilpipe_controller_cycles_total")
+            # The operators' alarm names the historian (with the state save, when that failed first): an
+            # event of the HistorianFault condition, also when the historian failed for a cycle only.
+            try:
+                wait_until(full(lambda _: any(active and "historian cannot write" in message
+                                              for active, message in alarms.events)), 60, 0.1,
+                           "a HistorianFault event naming the historian")
+            except AssertionError as exc:
+                raise AssertionError(f"{exc}; events: {alarms.events[-5:]}") from None
         # Control goes on: cycles keep coming, the plant keeps being stepped, the backlog overflows.
         text = wait_until(full(lambda t: metric(t, "oilpipe_controller_historian_dropped_rows_total") >= 30
                                and metric(t, "oilpipe_controller_cycles_total") >= cycles_at_fault + 100
@@ -163,6 +201,7 @@ def test_full_disk_never_stops_control_and_loses_rows_only_inside_a_gap(procs, t
         assert metric(text, "oilpipe_controller_historian_write_errors_total") >= 1
         assert metric(text, "oilpipe_controller_state_save_errors_total") >= 1
         assert metric(text, "oilpipe_controller_healthy") == 1.0  # the cycles themselves are healthy
+        assert asyncio.run(read_alarm(endpoint, "HistorianFault"))[0] is True  # the state save fails still
         code, body = http_get(port, "/readyz")
         assert code == 503
         ready = json.loads(body)

@@ -583,10 +583,11 @@ class ControlCycle:
         self._alarm(key, not ok, message if not ok else f"{key} writing again", t_s, self._pending_events, data)
         if not ok:
             self._alarms[key] = message  # the alarm stays one; its message follows the latest failure
-        fault = "; ".join(self._alarms[k] for k in ("historian", "state") if k in self._alarms)
+        failing = [k for k in ("historian", "state") if k in self._alarms]
+        fault = "; ".join(self._alarms[k] for k in failing)
         if self.dispatch is not None and hasattr(self.dispatch, "set_historian_fault"):
             try:
-                self.dispatch.set_historian_fault(fault)
+                self.dispatch.set_historian_fault(fault, "+".join(failing))
             except Exception:  # the operators' server must never stop the control cycle
                 log.exception("dispatch set_historian_fault failed")
 

@@ -68,6 +68,9 @@ class Verdict:
     severity: int = 0
     message: str = ""
     level: str = ""
+    cause: str = ""
+    """What is wrong, in words that change only when the fault does (the message's numbers change every
+    cycle): a new cause is a new event, so the condition's Message names it (a store failing besides another)."""
 
 
 KEEP = None  # an evaluator's "no judgement this cycle"
@@ -134,9 +137,10 @@ class AlarmEvaluator:
         self._bad_cycles: dict[str, int] = {}
 
     def evaluate(self, res: CycleResult, levels: dict[str, str], link_ok: bool,
-                 historian_fault: str = "") -> dict[str, Verdict | None]:
+                 historian_fault: str = "", historian_cause: str = "") -> dict[str, Verdict | None]:
         """``levels``: each alarm's current level ("" when inactive), for the hysteresis;
-        ``historian_fault``: what the service cannot write ("" when it can)."""
+        ``historian_fault``: what the service cannot write ("" when it can); ``historian_cause``: which of its
+        stores fail (``historian``, ``state``), whose change is a new event."""
         out: dict[str, Verdict | None] = {}
         pv, bad = res.pv, res.bad
         for k, st in enumerate(self.plant.pipeline.stations[:2]):
@@ -182,7 +186,8 @@ class AlarmEvaluator:
             out["SensorBad"] = Verdict(True, 500, "bad signals: " + ", ".join(f"{t} ({bad[t]})" for t in persistent))
         else:
             out["SensorBad"] = Verdict(False)
-        out["HistorianFault"] = Verdict(True, 700, historian_fault) if historian_fault else Verdict(False)
+        out["HistorianFault"] = Verdict(True, 700, historian_fault, cause=historian_cause or historian_fault) \
+            if historian_fault else Verdict(False)
         return out
 
     def _measured_tags(self) -> list[str]:
@@ -220,6 +225,7 @@ class AlarmState:
     severity: int = 0
     level: str = ""
     message: str = ""
+    cause: str = ""
     changed_wall: float = 0.0
     event_id: bytes | None = None
     """EventId of the last event fired for this alarm: what an Acknowledge must name."""
@@ -267,14 +273,15 @@ class AlarmBook:
             if v is None:
                 continue
             s = self.states[name]
-            if v.active and (not s.active or v.level != s.level or v.severity > s.severity):
+            if v.active and (not s.active or v.level != s.level or v.severity > s.severity or v.cause != s.cause):
                 s.active, s.acked, s.acked_by, s.comment = True, False, "", ""
                 s.severity, s.level, s.message, s.changed_wall = v.severity, v.level, v.message, wall
+                s.cause = v.cause
                 changed.append(name)
             elif v.active:
                 s.message = v.message  # same state, fresher numbers: no new event
             elif s.active:
-                s.active, s.level, s.changed_wall = False, "", wall
+                s.active, s.level, s.cause, s.changed_wall = False, "", "", wall
                 s.message = f"{name} cleared"
                 changed.append(name)
         return changed

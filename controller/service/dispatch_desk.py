@@ -89,6 +89,7 @@ class OperatorDesk:
         self.book = AlarmBook(list(self.evaluator.defs))
         self.link_ok = True
         self.historian_fault = ""
+        self.historian_cause = ""
         self.results: Counter[str] = Counter()
         self.ready = True
         """False until the service has taken the plant over: commands are refused (BadInvalidState) until then."""
@@ -98,15 +99,18 @@ class OperatorDesk:
     def set_plant_link(self, ok: bool) -> None:
         self.link_ok = bool(ok)
 
-    def set_historian_fault(self, message: str) -> None:
+    def set_historian_fault(self, message: str, cause: str = "") -> None:
+        """``message`` for the operators ("" when every store writes); ``cause``: which stores fail."""
         self.historian_fault = str(message or "")
+        self.historian_cause = str(cause or "") if self.historian_fault else ""
 
     def publish(self, result: CycleResult | None, events: list[Event]) -> None:
         """Evaluate the dispatch alarms on this cycle's result (the last one while the link is down)."""
         res = result if result is not None else self.handle.latest
         if res is None:
             return
-        verdicts = self.evaluator.evaluate(res, self.book.levels(), self.link_ok, self.historian_fault)
+        verdicts = self.evaluator.evaluate(res, self.book.levels(), self.link_ok, self.historian_fault,
+                                           self.historian_cause)
         for name in self.book.update(verdicts, time.time()):
             s = self.book.states[name]
             s.new_event()

@@ -370,9 +370,9 @@ class DispatchSupervisor:
         if self.desk is not None:
             self.desk.set_plant_link(ok)
 
-    def set_historian_fault(self, message: str) -> None:
+    def set_historian_fault(self, message: str, cause: str = "") -> None:
         if self.desk is not None:
-            self.desk.set_historian_fault(message)
+            self.desk.set_historian_fault(message, cause)
 
     def publish(self, result: CycleResult | None, events: list[Event]) -> None:
         if self.desk is not None and self.enabled:
