@@ -186,7 +186,7 @@ class AlarmEvaluator:
             out["SensorBad"] = Verdict(True, 500, "bad signals: " + ", ".join(f"{t} ({bad[t]})" for t in persistent))
         else:
             out["SensorBad"] = Verdict(False)
-        out["HistorianFault"] = Verdict(True, 700, historian_fault, cause=historian_cause or historian_fault) \
+        out["HistorianFault"] = Verdict(True, 700, historian_fault, cause=historian_cause) \
             if historian_fault else Verdict(False)
         return out
 
