@@ -98,9 +98,9 @@ async def read_alarm(endpoint: str, name: str) -> tuple[bool, str]:
 class HistorianFaultEvents:
     """The HistorianFault condition's events, on a subscription of its own thread for the test's span.
 
-    The condition's Message is that of its last event, and the historian may fail for a few cycles only
-    (SQLite writes again into space of its own: the write-ahead log, pages it freed), so polling the
-    Message can miss it on a loaded machine; the events cannot be missed.
+    The condition's Message is that of its last event, and the historian may fail for a cycle or a few
+    only, so polling the Message can miss the event that named it on a loaded machine; a subscription
+    receives every event.
     """
 
     def __init__(self, endpoint: str):
@@ -125,8 +125,7 @@ class HistorianFaultEvents:
             sub = await client.create_subscription(50, self)
             await sub.subscribe_events(client.nodes.server, ua.ObjectIds.OffNormalAlarmType)
             self._ready.set()
-            while not self._stop.is_set():
-                await asyncio.sleep(0.05)
+            await asyncio.to_thread(self._stop.wait)  # the subscription lives until the test leaves the block
 
     def __enter__(self):
         self._thread.start()
