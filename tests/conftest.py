@@ -55,6 +55,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_mpc_qp": (UNIT,),                    # MPC formulation, real QPs
     "test_mpc_closed_loop": (UNIT,),           # MPC against the lumped plant (in-process harness)
     "test_mpc_warm_restart": (UNIT,),          # MPC state saved and restored
+    "test_mpc_viscosity_seed": (UNIT,),        # the cold start's viscosity from the steady balance
     "test_noise_adaptation": (UNIT,),          # meter noise learned from the innovations
     "test_plc": (UNIT,),                       # station PLC logic
     "test_plc_defences": (UNIT,),              # PLC defences on real plant states
@@ -138,6 +139,7 @@ TESTS: dict[str, tuple[str, ...]] = {
     "test_lineup::test_a_trip_re_plans_onto_the_head_station": (SLOW,),  # 2 cases, 5.8 s, up to 3.5 s
     "test_lineup::test_advise_then_apply_the_advised_lineup": (SLOW,),  # 6.3 s
     "test_lineup::test_apply_is_refused_when_nothing_is_advised": (SLOW,),  # 1.4 s
+    "test_lineup::test_an_unreachable_call_while_the_mpc_learns_the_line_starts_no_change": (SLOW,),  # 8 s
     "test_lineup::test_auto_changes_lineup_and_back": (SLOW,),  # 2 cases, 21 s, up to 13 s
     "test_lineup::test_start_from_rest_on_the_head_station_alone": (SLOW,),  # 4.1 s
     # its module fixture (the runs): 28 s, for four tests

@@ -313,8 +313,8 @@ def test_a_change_at_the_edge_of_both_ranges_keeps_the_flow_in_the_band(controll
     0.0104 m3/s): the change back to both stations took the flow 15 l/s under the setpoint for a minute,
     its plan started from one sample of the meter, handed NPS-1's rise over while NPS-2 was still ramping
     and ran open loop. The PID calls the setpoint out of reach of both stations after 10 min and runs the
-    change both ways; the MPC holds it on both (its report in the first minute after taking over starts
-    no change: a controller's model is only as good as what it has learned of the line)."""
+    change both ways; the MPC, which takes the oil's viscosity from its settling hold, holds it on both
+    and never calls it out of reach."""
     from oilpipe.campaign import judge, sample_scenario
 
     sc = sample_scenario(3, 193)
@@ -322,10 +322,27 @@ def test_a_change_at_the_edge_of_both_ranges_keeps_the_flow_in_the_band(controll
     changed_back = any("line-up change done: running on NPS1+NPS2" in tr["reason"] for tr in rec.transitions)
     assert changed_back == (controller == "pid")
     if controller == "mpc":
-        # It did call the setpoint out of reach while it learned the line; that started no change.
-        first_minute = [r["status"] for r in rec.rows if r["t_s"] <= 60.0]
-        assert "setpoint_unreachable" in first_minute
         assert not any("line-up change" in tr["reason"] for tr in rec.transitions)
+    verdict = judge(sc, rec, evaluate(rec), feasible=True)
+    assert verdict["limit_violation_cycles"] == 0
+    assert verdict["outside_band_quiet_s"] == 0.0, verdict
+
+
+def test_an_unreachable_call_while_the_mpc_learns_the_line_starts_no_change():
+    """The same run with an MPC that starts from the datasheet's oil (no viscosity seed): in its first
+    minute it calls the setpoint out of reach of both stations (its model is another oil's); within
+    ``lineup.dwell_s`` of its taking command that starts no change (a controller's model is only as
+    good as what it has learned of the line)."""
+    from oilpipe.campaign import judge, sample_scenario
+
+    base = _settings("auto")
+    mpc = base.adaptive.mpc.model_copy(update={"viscosity_seed_samples": 0})
+    settings = base.model_copy(update={"adaptive": base.adaptive.model_copy(update={"mpc": mpc})})
+    sc = sample_scenario(3, 193)
+    rec = run_scenario(sc, PLANT, settings, "mpc")
+    first_minute = [r["status"] for r in rec.rows if r["t_s"] <= 60.0]
+    assert "setpoint_unreachable" in first_minute
+    assert not any("line-up change" in tr["reason"] for tr in rec.transitions)
     verdict = judge(sc, rec, evaluate(rec), feasible=True)
     assert verdict["limit_violation_cycles"] == 0
     assert verdict["outside_band_quiet_s"] == 0.0, verdict

@@ -54,6 +54,7 @@ from controller.mpc.rls import RecursiveLeastSquares
 from controller.mpc.settings import AdaptiveMpcSettings
 from controller.mpc.step import command_step, target_step
 from controller.mpc.target import SteadyTarget
+from controller.mpc.viscosity_seed import ViscositySeed
 from controller.safety import SpeedLimits
 from oilpipe.config import PlantConfig
 from oilpipe.hydraulics.line import Line
@@ -157,6 +158,9 @@ class AdaptiveMpc:
         self._detectable = True
         self._commanding = False
         self._restored: dict | None = None
+        self._seed: ViscositySeed | None = None
+        self._nu_known = False
+        """Whether the viscosity estimate is the oil's (seeded from the balance, restored, or given up on)."""
 
     # ------------------------------------------------------------------ protocol
     def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
@@ -196,6 +200,7 @@ class AdaptiveMpc:
             flow_m3_s = self._flow_estimate()  # its own filtered flow: the frame was wrong, the flow was not
         self.kf = None
         self.model = None
+        self._seed = None  # a window begun on the old line-up does not hold for the new one
         self.monitor.reset()
         self._fault_cycles = 0
         self._init_flow = flow_m3_s if flow_m3_s is not None and math.isfinite(flow_m3_s) else None
@@ -237,6 +242,7 @@ class AdaptiveMpc:
         if not (math.isfinite(d) and abs(d) < 1.0 and math.isfinite(var) and var > 0.0):
             raise ValueError("saved disturbance estimate is not plausible")
         self._nu_hat = self._nu_lin = nu
+        self._nu_known = True
         self._restored = dict(state)
 
     def _apply_restored(self, setpoint: float) -> None:
@@ -378,6 +384,10 @@ class AdaptiveMpc:
             self.model = self._linearise(max(q0, 1e-3), speeds, self._nu_hat, steady=False)
             self._new_filter(self.model, q0 - self.model.flow_m3_s)
             self._t_last, self._speeds_last = pv.t_s, speeds
+            # A cold start on a running line takes the oil from its first steady samples (the settling hold's);
+            # a start from rest learns it by the low-pass (the start-up's speeds ramp).
+            if flow_ok and q0 >= 0.01 and not self._nu_known and self._restored is None:
+                self._seed = self._new_seed()
             self._posterior_last = None
             relin = "init"
         cycles = max(int(round((pv.t_s - self._t_last) / self.cycle_s)), 0) if self._t_last is not None else 1
@@ -468,7 +478,11 @@ class AdaptiveMpc:
         self._posterior_last = self.kf.x.copy() if (kf_updated and self.model.is_operating_point) else None
         self._posterior_var_last = float(self.kf.P[0, 0])
         # Viscosity estimate from the steady flow the model expects at these speeds, and re-linearisation.
-        if self.model.is_operating_point:
+        seeded = (self.model.is_operating_point and self._seed is not None and kf_updated
+                  and not self.monitor.fault and self._seed_viscosity(pv.t_s, y, speeds, setpoint))
+        if seeded:
+            relin = "viscosity_seed"
+        elif self.model.is_operating_point:
             m = self.model
             q_ss = m.flow_m3_s + (m.b @ (s1 - np.asarray(m.speeds)) + float(self.kf.x[1]) + m.c) / (1.0 - m.a)
             nu = viscosity_from_balance(self.line, q_ss, speeds)
@@ -487,6 +501,43 @@ class AdaptiveMpc:
         self._update_bias(pv, speeds)
         self._t_last, self._speeds_last = pv.t_s, speeds
         return _Observation(speeds, kf_updated, nis, outlier, rls_reason, relin)
+
+    def _new_seed(self) -> ViscositySeed:
+        ms = self.settings.mpc
+        f = self.settings.kalman.viscosity_plausible_factor
+        return ViscositySeed(self.line, ms.viscosity_seed_samples, ms.viscosity_seed_max_samples,
+                             ms.viscosity_seed_speed_tolerance, ms.viscosity_seed_acceleration_m3_s2,
+                             (self._nu_nominal / f, self._nu_nominal * f))
+
+    def _seed_viscosity(self, t_s: float, flow_m3_s: float, speeds, setpoint: float) -> bool:
+        """A cold start's first steady samples: once they give the oil's viscosity, the design model is rebuilt
+        at it (bumpless: the disturbance absorbs the difference). True when it was."""
+        seed = self._seed
+        nu = seed.push(t_s, flow_m3_s, speeds)
+        if seed.done:
+            self._seed = None
+            self._nu_known = True
+        if nu is None:
+            return False
+        self._nu_hat = nu
+        self._set_model(self._operating_model(setpoint, nu, speeds), speeds, True)
+        self._nu_lin = nu
+        self._reset_rls(self.model)
+        # The window was steady: its mean is the flow, and the disturbance the one that holds it there. The
+        # filter's own estimate had followed the datasheet oil's drift meanwhile (its prior model was wrong).
+        m = self.model
+        dq = seed.mean_flow_m3_s - m.flow_m3_s
+        n = np.asarray(seed.mean_speeds, dtype=float) - np.asarray(m.speeds, dtype=float)
+        d_before = float(self.kf.x[1])
+        d = (1.0 - m.a) * dq - float(m.b @ n) - m.c
+        self.kf.x = np.array([dq, d])
+        P = self.kf.P.copy()
+        P[0, 0] = min(float(P[0, 0]), float(self.kf.R[0, 0]) / max(self.settings.mpc.viscosity_seed_samples, 1))
+        P[0, 1] = P[1, 0] = 0.0
+        self.kf.P = P
+        self._d_report_offset += d_before - d
+        self._posterior_last = None
+        return True
 
     def _learn_noise(self, upd) -> None:
         """Covariance matching of the meter noise, while nothing else explains the innovations.

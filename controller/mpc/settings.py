@@ -166,6 +166,22 @@ class MpcSettings(Frozen):
     viscosity_filter_s: float = Field(
         60.0, gt=0.0, le=36000.0, description="time constant of the viscosity estimate's low-pass [s]"
     )
+    viscosity_seed_samples: int = Field(
+        10, ge=0, le=10000,
+        description="at a cold start in command (no saved state), the viscosity is taken from the steady balance of "
+                    "this many measured flows while the speeds stand still (0: off, else 3 or more; at most "
+                    "kalman.settle_updates keeps the window inside the settling hold) [samples]",
+    )
+    viscosity_seed_max_samples: int = Field(
+        10, ge=1, le=1_000_000,
+        description="samples the cold-start balance is tried on before it gives up (10: the settling hold's) [samples]"
+    )
+    viscosity_seed_speed_tolerance: float = Field(
+        2e-3, ge=0.0, le=1.0, description="largest speed spread of a steady window for the cold-start balance [-]"
+    )
+    viscosity_seed_acceleration_m3_s2: float = Field(
+        2e-4, ge=0.0, le=1.0, description="largest flow trend of a steady window for the cold-start balance [m^3/s^2]"
+    )
     relinearise_viscosity_change: float = Field(
         0.15, gt=0.0, le=10.0, description="re-linearise when the viscosity estimate moves by this fraction [-]"
     )
@@ -181,6 +197,11 @@ class MpcSettings(Frozen):
     def _horizons(self) -> MpcSettings:
         if self.control_horizon > self.prediction_horizon:
             raise ValueError("control_horizon must not exceed prediction_horizon")
+        n = self.viscosity_seed_samples
+        if n != 0 and not 3 <= n <= self.viscosity_seed_max_samples:
+            # A trend needs three samples to be judged against its noise.
+            raise ValueError(f"viscosity_seed_samples {n}: 0 (off) or 3 .. viscosity_seed_max_samples "
+                             f"({self.viscosity_seed_max_samples})")
         return self
 
 
