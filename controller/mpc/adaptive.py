@@ -234,8 +234,7 @@ class AdaptiveMpc:
         if state.get("version") != self.STATE_VERSION:
             raise ValueError(f"saved MPC state version {state.get('version')!r}, expected {self.STATE_VERSION}")
         nu = float(state["viscosity_estimate_m2_s"])
-        f = self.settings.kalman.viscosity_plausible_factor
-        lo, hi = self._nu_nominal / f, self._nu_nominal * f
+        lo, hi = self._plausible_viscosity()
         if not (math.isfinite(nu) and lo <= nu <= hi):
             raise ValueError(f"saved viscosity estimate {nu} m2/s outside [{lo}, {hi}]")
         d, var = float(state["disturbance_m3_s"]), float(state["disturbance_variance"])
@@ -502,12 +501,16 @@ class AdaptiveMpc:
         self._t_last, self._speeds_last = pv.t_s, speeds
         return _Observation(speeds, kf_updated, nis, outlier, rls_reason, relin)
 
+    def _plausible_viscosity(self) -> tuple[float, float]:
+        """The viscosities a credible estimate lies within: nominal / f .. nominal * f. [m^2/s]"""
+        f = self.settings.kalman.viscosity_plausible_factor
+        return self._nu_nominal / f, self._nu_nominal * f
+
     def _new_seed(self) -> ViscositySeed:
         ms = self.settings.mpc
-        f = self.settings.kalman.viscosity_plausible_factor
         return ViscositySeed(self.line, ms.viscosity_seed_samples, ms.viscosity_seed_max_samples,
                              ms.viscosity_seed_speed_tolerance, ms.viscosity_seed_acceleration_m3_s2,
-                             (self._nu_nominal / f, self._nu_nominal * f))
+                             self._plausible_viscosity())
 
     def _seed_viscosity(self, t_s: float, flow_m3_s: float, speeds, setpoint: float) -> bool:
         """A cold start's first steady samples: once they give the oil's viscosity, the design model is rebuilt
@@ -608,9 +611,8 @@ class AdaptiveMpc:
 
     def _estimator_fault(self) -> bool:
         """Windowed NIS test, and a viscosity estimate outside the plausible range; re-initialise if it lasts."""
-        ks = self.settings.kalman
-        f = ks.viscosity_plausible_factor
-        implausible = not (self._nu_nominal / f <= self._nu_hat <= self._nu_nominal * f)
+        lo, hi = self._plausible_viscosity()
+        implausible = not (lo <= self._nu_hat <= hi)
         # The NIS window judges against the learned meter noise (the datasheet's until it is learned, two
         # minutes at the operating point: a noisier meter may then cost one fallback, after which the
         # test knows it).

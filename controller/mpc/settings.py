@@ -168,8 +168,8 @@ class MpcSettings(Frozen):
     )
     viscosity_seed_samples: int = Field(
         10, ge=0, le=10000,
-        description="at a cold start in command (no saved state), the viscosity is taken from the steady balance of "
-                    "this many measured flows while the speeds stand still (0: off, else 3 or more; at most "
+        description="at a cold start on a running line (no saved state), the viscosity is taken from the steady "
+                    "balance of this many measured flows while the speeds stand still (0: off, else 3 or more; at most "
                     "kalman.settle_updates keeps the window inside the settling hold) [samples]",
     )
     viscosity_seed_max_samples: int = Field(
