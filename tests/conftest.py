@@ -169,6 +169,7 @@ TESTS: dict[str, tuple[str, ...]] = {
     "test_noise_adaptation::test_no_handover_at_any_meter_noise": (SLOW,),  # 5 cases, 27.2 s, up to 5.8 s
     "test_noise_adaptation::test_a_handover_moves_the_true_flow_less_than_the_meter_noise_band": (SLOW,),  # 3 cases, 22 s under load, up to 8 s
     "test_noise_adaptation::test_the_issue_case_the_mpc_at_or_below_the_pid": (SLOW,),  # 7.6 s
+    "test_noise_adaptation::test_no_return_to_auto_while_the_mpc_filter_still_faults": (SLOW,),  # 6.5 s
     # its module fixture (a real service with its dispatch server): 5.2 s, for three tests
     "test_observability_rules::test_every_metric_of_the_rules_is_on_the_real_metrics_page": (SLOW,),
     "test_observability_rules::test_every_metric_of_the_dashboard_is_on_the_real_metrics_page": (SLOW,),

@@ -186,3 +186,21 @@ def test_a_handover_moves_the_true_flow_less_than_the_meter_noise_band(flow_sigm
         ref = q[(t >= th - 120.0) & (t < th)].mean()
         excursion = np.abs(q[(t >= th) & (t < th + 120.0)] - ref).max()
         assert excursion < 2.0 * flow_sigma, (th, excursion)
+
+
+def test_no_return_to_auto_while_the_mpc_filter_still_faults():
+    """Campaign seed 4, run 35 (the oil thins from 7.60e-6 to 3.06e-6 m2/s, meter noise 0.0026 m3/s): the
+    MPC's innovation test hands over to the PID after the jump. The return counted only the measurements'
+    health, so the MPC came back while its own filter still faulted and handed over again: four handovers
+    that no fault caused. The return now waits for the filter too: one handover out, one back."""
+    from oilpipe.campaign import judge, sample_scenario
+
+    settings = SETTINGS.model_copy(update={"lineup": SETTINGS.lineup.model_copy(update={"mode": "auto"})})
+    sc = sample_scenario(4, 35)
+    rec = run_scenario(sc, PLANT, settings, "mpc")
+    handovers = [(tr["from"], tr["to"], tr["reason"]) for tr in _handovers(rec)]
+    assert [h[:2] for h in handovers] == [("Auto", "Fallback"), ("Fallback", "Auto")], rec.transitions
+    assert handovers[0][2] == "estimator innovation out of bounds"
+    verdict = judge(sc, rec, evaluate(rec), feasible=True)
+    assert verdict["limit_violation_cycles"] == 0
+    assert verdict["pass_handovers"], verdict
