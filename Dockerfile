@@ -13,9 +13,10 @@ FROM ${PYTHON_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
 COPY pyproject.toml setup.py MANIFEST.in README.md ./
-# config/ only for the wheel's package data (oilpipe/defaults: the built-in scenarios and defaults);
+# config/ only for the wheel's package data (oilline/defaults: the built-in scenarios and defaults);
 # the final image reads its config from /etc/oilpipe, which stays empty until mounted.
 COPY config ./config
+COPY oilline ./oilline
 COPY oilpipe ./oilpipe
 COPY controller ./controller
 COPY plant_sim ./plant_sim

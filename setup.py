@@ -1,7 +1,7 @@
 """Build hook: the defaults of config/ (TOML files and built-in scenarios) become package data.
 
-``config/`` stays the one source in the repository; a wheel carries a copy as ``oilpipe/defaults/``,
-which :func:`oilpipe.config.default_config_dir` uses when there is neither ``OILPIPE_CONFIG_DIR`` nor a
+``config/`` stays the one source in the repository; a wheel carries a copy as ``oilline/defaults/``,
+which :func:`oilline.config.default_config_dir` uses when there is neither ``OILPIPE_CONFIG_DIR`` nor a
 ``config/`` beside the packages (an installed package, outside the repository). Everything else
 is in pyproject.toml.
 """
@@ -21,7 +21,7 @@ class build_py_with_defaults(build_py):  # noqa: N801 - setuptools' naming
         src = HERE / "config"
         if not src.is_dir():  # an sdist without config/ cannot carry the defaults
             raise SystemExit("setup.py: config/ is missing: the package's defaults come from it")
-        dst = Path(self.build_lib) / "oilpipe" / "defaults"
+        dst = Path(self.build_lib) / "oilline" / "defaults"
         if dst.exists():
             shutil.rmtree(dst)
         for f in sorted(src.rglob("*.toml")):

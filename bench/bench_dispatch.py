@@ -56,19 +56,19 @@ from cryptography.x509.oid import ExtendedKeyUsageOID  # noqa: E402
 
 from controller.core import ControlCore  # noqa: E402
 from controller.modes import Mode  # noqa: E402
-from controller.service.dispatch import DispatchServer  # noqa: E402
-from controller.service.dispatch_config import NAMESPACE_URI, load_dispatch_config  # noqa: E402
-from controller.service.dispatch_desk import OperatorDesk  # noqa: E402
-from controller.service.dispatch_users import UserRecord, hash_password, write_users  # noqa: E402
+from controller.service.dispatch.config import NAMESPACE_URI, load_dispatch_config  # noqa: E402
+from controller.service.dispatch.desk import OperatorDesk  # noqa: E402
+from controller.service.dispatch.server import DispatchServer  # noqa: E402
+from controller.service.dispatch.users import UserRecord, hash_password, write_users  # noqa: E402
 from controller.service.handle import ControllerHandle  # noqa: E402
 from controller.settings import ControllerSettings  # noqa: E402
-from oilpipe.config import PlantConfig  # noqa: E402
-from oilpipe.hydraulics.line import Line  # noqa: E402
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow  # noqa: E402
-from oilpipe.scenarios import NoiseConfig  # noqa: E402
-from oilpipe.signals import measurement_names  # noqa: E402
+from oilline.config import PlantConfig  # noqa: E402
+from oilline.hydraulics.line import Line  # noqa: E402
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow  # noqa: E402
+from oilline.scenarios import NoiseConfig  # noqa: E402
+from oilline.signals import measurement_names  # noqa: E402
 from oilpipe.study import station_states  # noqa: E402
-from plant_sim.model import make_plant  # noqa: E402
+from plant_sim.plants import make_plant  # noqa: E402
 from plant_sim.plc import (  # noqa: E402
     StationCommand,
     StationPlcs,

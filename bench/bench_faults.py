@@ -34,8 +34,8 @@ DURATION_S = 1400.0
 def run_case(case: tuple[str, str, float, str]) -> dict:
     tag, fault, magnitude, controller = case
     from controller.settings import load_controller_settings
-    from oilpipe.config import load_plant_config
-    from oilpipe.scenarios import (
+    from oilline.config import load_plant_config
+    from oilline.scenarios import (
         NoiseConfig,
         Scenario,
         SensorFaultEvent,

@@ -25,7 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from controller import lineup as lu
-    from oilpipe.config import PlantConfig
+    from oilline.config import PlantConfig
 
     plant = PlantConfig()
     nus = np.geomspace(3e-6, 8e-5, args.viscosities)

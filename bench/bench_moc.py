@@ -18,9 +18,9 @@ import argparse
 import json
 import time
 
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
 from plant_sim.moc_plant import MocPlant
 from plant_sim.model import LumpedPlant
 

@@ -25,9 +25,9 @@ import numpy as np
 from controller.base import ProcessValues
 from controller.mpc.adaptive import AdaptiveMpc
 from controller.mpc.settings import AdaptiveMpcSettings, MpcSettings
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_point_for_flow
 from plant_sim.model import LumpedPlant
 
 

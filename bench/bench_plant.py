@@ -34,10 +34,10 @@ from pymodbus.client import AsyncModbusTcpClient
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from oilpipe.config import load_plant_config  # noqa: E402
-from oilpipe.scenarios import load_scenario  # noqa: E402
-from oilpipe.tagcodec import TagCodec, next_counter  # noqa: E402
-from oilpipe.tags import load_tag_table  # noqa: E402
+from oilline.config import load_plant_config  # noqa: E402
+from oilline.scenarios import load_scenario  # noqa: E402
+from oilline.tagcodec import TagCodec, next_counter  # noqa: E402
+from oilline.tags import load_tag_table  # noqa: E402
 from plant_sim.plc import load_plc_config  # noqa: E402
 from plant_sim.process import PlantCore  # noqa: E402
 

@@ -22,8 +22,8 @@ import numpy as np
 
 def run(scenario: str, controller: str) -> dict[str, np.ndarray]:
     from controller.settings import load_controller_settings
-    from oilpipe.config import load_plant_config
-    from oilpipe.scenarios import load_scenario
+    from oilline.config import load_plant_config
+    from oilline.scenarios import load_scenario
     from oilpipe.study import run_scenario
 
     times: dict[str, list[float]] = {"validate": [], "observe": [], "enforce": []}

@@ -31,10 +31,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 
-from controller.service.historian import read_cycles, replay_study_record  # noqa: E402
+from controller.service.historian import read_cycles  # noqa: E402
 from controller.settings import ControllerSettings  # noqa: E402
-from oilpipe.config import PlantConfig  # noqa: E402
-from oilpipe.scenarios import load_scenario  # noqa: E402
+from oilline.config import PlantConfig  # noqa: E402
+from oilline.scenarios import load_scenario  # noqa: E402
+from oilpipe.replay import replay_study_record  # noqa: E402
 from oilpipe.study import evaluate, run_scenario  # noqa: E402
 
 STEADY = """name = "steady"

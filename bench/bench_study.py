@@ -12,8 +12,8 @@ import statistics
 import time
 
 from controller.settings import load_controller_settings
-from oilpipe.config import load_plant_config
-from oilpipe.scenarios import load_scenario
+from oilline.config import load_plant_config
+from oilline.scenarios import load_scenario
 from oilpipe.study import evaluate, run_scenario
 
 

@@ -28,8 +28,8 @@ from controller.settings import ControllerSettings
 from controller.split import SplitMap
 from controller.startup import SpeedPlan, startup_plan, stop_plan
 from controller.validation import SignalRanges, Validator
-from oilpipe.config import PlantConfig
-from oilpipe.signals import station_tag
+from oilline.config import PlantConfig
+from oilline.signals import station_tag
 
 __all__ = ["CycleResult", "ControlCore"]
 

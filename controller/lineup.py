@@ -33,11 +33,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import linprog
 
-from oilpipe.config import G_M_S2, PlantConfig
-from oilpipe.hydraulics.friction import friction_gradient_array_pa_m
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.pump import speed_for_pressure_rise
-from oilpipe.hydraulics.steady import steady_flow
+from oilline.config import G_M_S2, PlantConfig
+from oilline.hydraulics.friction import friction_gradient_array_pa_m
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.pump import speed_for_pressure_rise
+from oilline.hydraulics.steady import steady_flow
 
 __all__ = ["Lineup", "LineupRange", "LineupAnalysis", "LineupMap", "lineup_name"]
 

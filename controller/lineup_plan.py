@@ -37,7 +37,7 @@ from controller.lineup import (
 )
 from controller.settings import LineupSettings
 from controller.split import SplitMap
-from oilpipe.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
+from oilline.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
 
 __all__ = ["LineupChange", "LineupPlanner"]
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow
 
 __all__ = ["ChangeTrim"]
 

@@ -17,7 +17,7 @@ from controller.base import ControlOutput, ProcessValues
 from controller.safety import SpeedLimits, clamp_speeds
 from controller.settings import PidSettings
 from controller.split import SplitMap
-from oilpipe.hydraulics.line import driving_pressure_pa
+from oilline.hydraulics.line import driving_pressure_pa
 
 __all__ = ["PidTuning", "simc_tuning", "PidController", "TRACKING_FILTER_S"]
 

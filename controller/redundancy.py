@@ -55,8 +55,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.settings import RedundancySettings
-from oilpipe.config import G_M_S2, PipelineConfig
-from oilpipe.signals import FLOW, HEAD_FLOW, TANK_PRESSURE, route_tag, station_tag
+from oilline.config import G_M_S2, PipelineConfig
+from oilline.signals import FLOW, HEAD_FLOW, TANK_PRESSURE, route_tag, station_tag
 
 __all__ = ["LineObservationModel", "ProfileMap", "Exclusion", "Reconciliation", "Reconciler"]
 

@@ -7,7 +7,7 @@ from controller.pid import PidController
 from controller.safety import SpeedLimits
 from controller.settings import ControllerSettings
 from controller.split import SplitMap
-from oilpipe.config import ConfigError, PlantConfig
+from oilline.config import ConfigError, PlantConfig
 
 __all__ = ["CONTROLLER_NAMES", "make_operating_controller"]
 
@@ -29,6 +29,7 @@ def make_operating_controller(
         import qpsolvers
 
         from controller.mpc.adaptive import AdaptiveMpc
+        from controller.mpc.wave_mpc import WaveMpc
 
         solver = settings.adaptive.mpc.solver
         if solver not in qpsolvers.available_solvers:
@@ -36,5 +37,8 @@ def make_operating_controller(
                 f"adaptive.mpc.solver = {solver!r}: not installed here; available: {', '.join(qpsolvers.available_solvers)}"
             )
 
-        return AdaptiveMpc(plant, settings.adaptive, cycle_s)
+        # ``[adaptive.wave] enabled``: the wave design model, the same contract for a plant whose meter sees
+        # the stations through pressure waves.
+        design = WaveMpc if settings.adaptive.wave.enabled else AdaptiveMpc
+        return design(plant, settings.adaptive, cycle_s)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}")

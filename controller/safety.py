@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from oilpipe.config import G_M_S2, PlantConfig
-from oilpipe.hydraulics.pump import speed_for_pressure_rise
+from oilline.config import G_M_S2, PlantConfig
+from oilline.hydraulics.pump import speed_for_pressure_rise
 
 __all__ = ["SpeedLimits", "clamp_speeds", "is_finite_speeds"]
 

@@ -56,9 +56,9 @@ from numpy.typing import NDArray
 
 from controller.redundancy import LineObservationModel, Reconciler, Reconciliation
 from controller.settings import RedundancySettings, SafetySettings
-from oilpipe.config import G_M_S2, PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.signals import TANK_PRESSURE, route_tag, station_tag
+from oilline.config import G_M_S2, PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.signals import TANK_PRESSURE, route_tag, station_tag
 
 __all__ = ["Phase", "LineView", "SafetyDecision", "SafetyLayer"]
 

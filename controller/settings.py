@@ -12,7 +12,7 @@ from typing import Literal
 from pydantic import Field
 
 from controller.mpc.settings import AdaptiveMpcSettings
-from oilpipe.config import Frozen, default_config_dir, load_toml_model
+from oilline.config import Frozen, default_config_dir, load_toml_model
 
 __all__ = [
     "PidSettings",

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import BAR, Line
-from oilpipe.hydraulics.pump import speed_for_pressure_rise
-from oilpipe.hydraulics.steady import feasible_flow_range, steady_flow, steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import BAR, Line
+from oilline.hydraulics.pump import speed_for_pressure_rise
+from oilline.hydraulics.steady import feasible_flow_range, steady_flow, steady_point_for_flow
 
 __all__ = ["SplitMap"]
 

@@ -21,9 +21,9 @@ from numpy.typing import NDArray
 
 from controller.settings import StartupSettings
 from controller.split import SplitMap
-from oilpipe.hydraulics.line import driving_pressure_pa
-from oilpipe.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
-from oilpipe.hydraulics.steady import illinois, steady_flow
+from oilline.hydraulics.line import driving_pressure_pa
+from oilline.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
+from oilline.hydraulics.steady import illinois, steady_flow
 
 __all__ = ["SpeedPlan", "startup_plan", "stop_plan"]
 

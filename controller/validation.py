@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 from controller.base import ProcessValues
 from controller.redundancy import Reconciler, Reconciliation
 from controller.settings import ValidationSettings
-from oilpipe.config import PipelineConfig
-from oilpipe.signals import FLOW, measurement_names, route_tag, station_tag
+from oilline.config import PipelineConfig
+from oilline.signals import FLOW, measurement_names, route_tag, station_tag
 
 __all__ = ["SignalRanges", "default_ranges", "Validator", "Verdict"]
 

@@ -1,9 +1,9 @@
-"""oilpipe: adaptive-predictive control of a main oil pipeline.
+"""oilpipe: adaptive-predictive control of a main oil pipeline, the applications.
 
-The shared core lives here: configuration, the hydraulic model, scenarios,
-metrics, the offline study and the command line. ``controller`` holds the
-estimation and control numerics (and the service), ``plant_sim`` the plant
-simulator process.
+The top floor (docs/architecture.md): the offline study, the HIL run, the randomized campaign, the report,
+the historian's command line and the ``oilpipe`` command itself. They stand on ``controller`` (estimation,
+control and the controller service) and ``plant_sim`` (the plant simulator process), which stand on
+``oilline``: the line's configuration, signals, scenarios and hydraulics.
 """
 
 __version__ = "0.1.0"

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from oilpipe.scenarios import (
+from oilline.scenarios import (
     CommandEvent,
     NoiseConfig,
     Scenario,
@@ -262,7 +262,7 @@ def _run_one(job: tuple[int, int, tuple[str, ...], str]) -> dict[str, Any]:
     seed, run, controllers, lineup_mode = job
     from controller.lineup import LineupAnalysis
     from controller.settings import load_controller_settings
-    from oilpipe.config import load_plant_config
+    from oilline.config import load_plant_config
     from oilpipe.study import evaluate, run_scenario
 
     plant = load_plant_config()
@@ -405,7 +405,7 @@ def write_outputs(res: CampaignResult, out_dir: Path) -> dict[str, Any]:
 def controller_toml(lineup_mode: str) -> str:
     """The controller settings of a campaign as a file for ``oilpipe study --controller-config``: the
     project's controller.toml with the campaign's line-up mode."""
-    from oilpipe.config import default_config_dir
+    from oilline.config import default_config_dir
 
     path = default_config_dir() / "controller.toml"
     base = path.read_text() if path.exists() else ""

@@ -18,6 +18,7 @@ from typing import NoReturn
 
 import tomli_w
 
+from oilline.config import ConfigError
 from oilpipe.cliutil import (
     OneLineParser,
     check_out_dir,
@@ -27,7 +28,6 @@ from oilpipe.cliutil import (
     terminate_like_interrupt,
     terminated_by,
 )
-from oilpipe.config import ConfigError
 
 __all__ = ["main", "run", "build_parser", "version"]
 
@@ -47,8 +47,8 @@ def version() -> str:
 def _cmd_study(args: argparse.Namespace) -> int:
     from controller.registry import CONTROLLER_NAMES
     from controller.settings import load_controller_settings
-    from oilpipe.config import default_config_dir, load_plant_config
-    from oilpipe.scenarios import load_scenario
+    from oilline.config import default_config_dir, load_plant_config
+    from oilline.scenarios import load_scenario
     from oilpipe.study import run_scenario, terminal_progress, write_outputs
 
     scenario = load_scenario(args.scenario)
@@ -79,7 +79,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from oilpipe.scenarios import builtin_scenarios, load_scenario, scenarios_dir
+    from oilline.scenarios import builtin_scenarios, load_scenario, scenarios_dir
 
     names = builtin_scenarios()
     if not names:
@@ -104,7 +104,7 @@ def _scaled_service_config(args: argparse.Namespace) -> tuple[Path, str] | None:
     error stands. Returns (path of the derived file, note) or None when nothing needs scaling.
     """
     from controller.service.config import CycleConfig, PlantLinkConfig, load_service_config
-    from oilpipe.config import default_config_dir, read_toml
+    from oilline.config import default_config_dir, read_toml
 
     path = Path(args.config) if args.config else default_config_dir() / "service.toml"
     if not args.config and not path.exists():
@@ -188,7 +188,7 @@ def _add_optional_commands(sub) -> None:
         ("plant_sim.process", "plant", "run the plant simulator as a PLC on Modbus TCP / OPC UA"),
         ("plant_sim.admin", "plant-fault", "inject a fault into a running plant simulator"),
         ("controller.service.main", "controller", "run the controller service (2 s soft-PLC cycle)"),
-        ("controller.service.dispatch_users", "dispatch-user", "manage the dispatch OPC UA users (hashed passwords)"),
+        ("controller.service.dispatch.users", "dispatch-user", "manage the dispatch OPC UA users (hashed passwords)"),
         ("oilpipe.hil", "hil", "run plant and controller as separate processes on a scenario"),
         ("oilpipe.historian_cli", "historian", "the controller historian: export cycles and events, summarise runs"),
         ("oilpipe.campaign", "campaign", "a randomized scenario campaign: both controllers, judged against the criteria"),
@@ -203,9 +203,9 @@ def _add_optional_commands(sub) -> None:
         module.add_arguments(p)
         p.set_defaults(func=wrappers.get(command, module.run))
     try:
-        from controller.service import dispatch_nodeset
+        from controller.service.dispatch import nodeset as dispatch_nodeset
     except ModuleNotFoundError as exc:
-        if not (exc.name and "controller.service".startswith(exc.name)):
+        if not (exc.name and "controller.service.dispatch.nodeset".startswith(exc.name)):
             raise
         return
     p = sub.add_parser("dispatch", help="the dispatch OPC UA server's information model")

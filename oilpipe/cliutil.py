@@ -9,7 +9,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from oilpipe.config import ConfigError
+from oilline.config import ConfigError, one_line
 
 __all__ = ["OneLineParser", "check_out_dir", "interruptible", "signalled", "terminate_like_interrupt",
            "terminated_by", "one_line"]
@@ -23,17 +23,6 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):  # noqa: D401 - argparse's hook
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
-def one_line(text: str) -> str:
-    """A possibly multi-line message as one line ("a\\n  - b\\n  - c" -> "a: b; c")."""
-    lines = [ln.strip().removeprefix("- ").strip() for ln in str(text).splitlines() if ln.strip()]
-    if not lines:
-        return ""
-    head, rest = lines[0], lines[1:]
-    if not rest:
-        return head
-    return f"{head.rstrip(':')}: " + "; ".join(rest)
 
 
 def check_out_dir(path: Path | str, option: str = "--out") -> Path:

@@ -51,8 +51,8 @@ from pathlib import Path
 
 import tomli_w
 
-from oilpipe.config import ConfigError, default_config_dir, load_plant_config
-from oilpipe.scenarios import (
+from oilline.config import ConfigError, default_config_dir, load_plant_config
+from oilline.scenarios import (
     CommandEvent,
     LineupEvent,
     ManualSpeedEvent,
@@ -300,7 +300,7 @@ class HilRun:
         from cryptography.hazmat.primitives.serialization import Encoding
         from cryptography.x509.oid import ExtendedKeyUsageOID
 
-        from controller.service.dispatch_users import UserRecord, hash_password, write_users
+        from controller.service.dispatch.users import UserRecord, hash_password, write_users
 
         pki = self.work / "pki"
         key = cert_gen.generate_private_key()
@@ -509,8 +509,8 @@ class HilRun:
             read_measurements,
             verdicts,
         )
-        from oilpipe.hydraulics.line import Line, pressure_profile
-        from oilpipe.signals import measurement_names
+        from oilline.hydraulics.line import Line, pressure_profile
+        from oilline.signals import measurement_names
         from oilpipe.study import (
             PROFILE_MOMENTS_FRACTIONS,
             RunRecord,

@@ -21,7 +21,7 @@ import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
-from oilpipe.config import ConfigError
+from oilline.config import ConfigError
 
 __all__ = ["add_arguments", "run", "parse_time"]
 
@@ -50,7 +50,7 @@ def parse_time(text: str, option: str) -> tuple[str, float]:
 
 def _default_historian() -> Path:
     from controller.service.config import load_service_config
-    from oilpipe.config import default_config_dir
+    from oilline.config import default_config_dir
 
     cfg = default_config_dir() / "service.toml"
     return Path(load_service_config(cfg if cfg.exists() else None).historian.path)

@@ -58,7 +58,7 @@ def _unit(key: str) -> str:
 
 def scenario_timeline(scenario) -> list[dict]:
     """The scenario's own events: operator side (``operator``) and plant side (``fault``), on its clock."""
-    from oilpipe.scenarios import (
+    from oilline.scenarios import (
         CommandEvent,
         LocalStopEvent,
         ManualSpeedEvent,

@@ -23,23 +23,21 @@ import numpy as np
 
 from controller.core import ControlCore
 from controller.modes import Mode
+from controller.script import OperatorEvent, OperatorScript, ScriptAction
 from controller.settings import ControllerSettings
-from oilpipe import metrics as m
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line, driving_pressure_pa
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
-from oilpipe.scenarios import (
-    CommandEvent,
-    LineupEvent,
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line, driving_pressure_pa
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.scenarios import (
     LocalStopEvent,
-    ManualSpeedEvent,
-    ModeEvent,
     Scenario,
     SensorFaultEvent,
     StationTripEvent,
 )
-from oilpipe.signals import measurement_names, station_tag
-from plant_sim.model import PlantOutputs, make_plant
+from oilline.signals import measurement_names, station_tag
+from oilpipe import metrics as m
+from plant_sim.model import PlantOutputs
+from plant_sim.plants import make_plant
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,
@@ -194,8 +192,7 @@ def run_scenario(
     core = ControlCore(cfg, settings, dt, scenario.setpoint_at(0.0), scenario.startup_s, operating=controller)
     if scenario.start_from_rest:
         plant = make_plant(cfg)
-        plant.set_viscosity(nu0)
-        core.command("start", 0.0, user="scenario")
+        plant.set_viscosity(nu0)  # the operator's start comes from the script, at 0 s
     else:
         speeds, running = steady_start(cfg, core.lineups, scenario.setpoint_at(0.0), nu0, settings)
         plant = make_plant(cfg, flow_m3_s=steady_flow(line, speeds, nu0), speeds=speeds)
@@ -211,15 +208,15 @@ def run_scenario(
     record = RunRecord(controller=controller, scenario=scenario, plant=cfg)
     n = scenario.cycles
     moments = sorted({min(n - 1, int(round(f * (n - 1)))) for f in PROFILE_MOMENTS_FRACTIONS})
-    events = sorted(scenario.events, key=lambda e: e.t_s)
+    script = OperatorScript(scenario, 0.0, [s.name for s in cfg.pipeline.stations])
+    events = sorted((e for e in scenario.events if not isinstance(e, OperatorEvent)), key=lambda e: e.t_s)
     next_event = 0
     releases: list[tuple[float, int]] = []  # (end_s, station) of local stops
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
-        sp = scenario.setpoint_at(t)
-        if sp != core.op.setpoint_m3_s:
-            core.set_setpoint(sp)
+        record.transitions += [_script_transition(a, t) for a in script.apply(core, t, t)
+                               if a.kind == "lineup" or not a.accepted]
         for rel in [r for r in releases if r[0] <= t + 1e-9]:
             releases.remove(rel)
             plcs.local_release(rel[1], t, source="scenario")
@@ -234,25 +231,6 @@ def run_scenario(
                 plcs.local_stop(_station_index(cfg, ev.station), t, source="scenario")
                 if ev.end_s is not None:
                     releases.append((ev.end_s, _station_index(cfg, ev.station)))
-            elif isinstance(ev, ModeEvent | CommandEvent):
-                command = ev.mode if isinstance(ev, ModeEvent) else ev.command
-                try:
-                    core.command(command, t, user="scenario")
-                except PermissionError as exc:  # as an operator's: refused, recorded, the run goes on
-                    mode = str(core.modes.mode)
-                    record.transitions.append({"t_s": t, "from": mode, "to": mode, "by": "scenario",
-                                               "reason": f"command {command!r} refused: {exc}"})
-            elif isinstance(ev, ManualSpeedEvent):
-                core.set_manual_speed(_station_index(cfg, ev.station), ev.speed)
-            elif isinstance(ev, LineupEvent):
-                mode = str(core.modes.mode)
-                try:
-                    what = core.apply_lineup(t, user="scenario", lineup=ev.stations or None)
-                    record.transitions.append({"t_s": t, "from": mode, "to": mode, "by": "scenario",
-                                               "reason": f"line-up {what}"})
-                except PermissionError as exc:
-                    record.transitions.append({"t_s": t, "from": mode, "to": mode, "by": "scenario",
-                                               "reason": f"line-up refused: {exc}"})
             # plant_fault events concern the plant process (HIL) and do nothing offline
         readings = sensors.read(true_signals(out, cfg.pipeline), t)
         readings |= station_states(plcs, cfg)
@@ -278,6 +256,18 @@ def run_scenario(
             progress(k + 1, n)
     record.wall_s = time.perf_counter() - wall0
     return record
+
+
+def _script_transition(action: ScriptAction, t_s: float) -> dict:
+    """A line-up the scenario applied, or anything of its the core refused, as the record's transitions
+    show it (as an operator's refusal: recorded, and the run goes on)."""
+    if action.accepted:
+        reason = f"line-up {action.what}"
+    elif action.command:
+        reason = f"command {action.command!r} refused: {action.error}"
+    else:
+        reason = f"{'line-up' if action.kind == 'lineup' else action.kind} refused: {action.error}"
+    return {"t_s": t_s, "from": action.mode, "to": action.mode, "by": "scenario", "reason": reason}
 
 
 def steady_start(cfg: PlantConfig, lineups, setpoint_m3_s: float, viscosity_m2_s: float,

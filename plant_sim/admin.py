@@ -41,8 +41,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, TypeAdapter, ValidationError
 
-from oilpipe.config import Frozen, format_validation_error
-from oilpipe.scenarios import FAULT_KINDS
+from oilline.config import Frozen, format_validation_error
+from oilline.scenarios import FAULT_KINDS
 
 __all__ = [
     "DEFAULT_ADMIN_PORT",

@@ -8,7 +8,7 @@ Both faces (Modbus TCP, OPC UA) put every client write through one
    (IP addresses or CIDR networks; ``[plc] allowed_writers``, CLI
    ``--allow-writer``) is refused.
 2. **No stale frame**: a write carrying a heartbeat that is not newer
-   (:func:`oilpipe.tagcodec.counter_newer`) than the last accepted one is
+   (:func:`oilline.tagcodec.counter_newer`) than the last accepted one is
    refused entirely: after a network partition a delayed copy of the
    controller's last write must not reach the plant once the link heals.
 3. **Active controller**: the connection that last wrote an accepted
@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from oilpipe.tagcodec import counter_newer
+from oilline.tagcodec import counter_newer
 from plant_sim.eventlog import EventLog
 
 __all__ = ["Peer", "new_connection_id", "WriteGuard", "REFUSAL_REASONS", "HEARTBEAT"]

@@ -38,8 +38,8 @@ from typing import NamedTuple, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from oilpipe.config import G_M_S2, MocConfig, PumpCurve
-from oilpipe.hydraulics.pump import station_pressure_rise_pa
+from oilline.config import G_M_S2, MocConfig, PumpCurve
+from oilline.hydraulics.pump import station_pressure_rise_pa
 
 __all__ = [
     "MocConfig",

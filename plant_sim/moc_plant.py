@@ -34,9 +34,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.friction import friction_gradient_array_pa_m
-from oilpipe.hydraulics.line import BAR, Line, Profile, flow_derivative_m3_s2
+from oilline.config import PlantConfig
+from oilline.hydraulics.friction import friction_gradient_array_pa_m
+from oilline.hydraulics.line import BAR, Line, Profile, flow_derivative_m3_s2
 from plant_sim.moc import (
     JunctionResult,
     MocConfig,
@@ -83,7 +83,7 @@ def lumped_profile_on_grid(
     """The lumped profile (9)-(10) at the MOC nodes, floored at atmospheric as the lumped model does. [Pa]
 
     The same backward integration from the tank farm as
-    :func:`oilpipe.hydraulics.line.pressure_profile`, evaluated at the MOC
+    :func:`oilline.hydraulics.line.pressure_profile`, evaluated at the MOC
     nodes with the exact z(x), so that a steady flow gives the MOC's
     discrete steady state node by node. A station's suction node gets the
     pressure before its rise.

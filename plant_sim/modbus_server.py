@@ -10,7 +10,7 @@ Every client request passes through the device's ``action`` hook, which
 - refuses a write (FC 5, 6, 15, 16, 22, 23) from an address outside the
   allowed writers with exception 1 (ILLEGAL_FUNCTION: this client may not
   use write functions), before anything is decoded;
-- decodes and validates a write with :class:`oilpipe.tagcodec.TagCodec`
+- decodes and validates a write with :class:`oilline.tagcodec.TagCodec`
   and refuses a bad one with exception 3 (illegal data value), logged,
   before it reaches the datastore or the model;
 - refuses, again with exception 1, a write that breaks the
@@ -68,7 +68,7 @@ from pymodbus.server import ModbusTcpServer, ModbusTlsServer
 from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from oilpipe.tagcodec import CodecError, TagCodec, encode_value
+from oilline.tagcodec import CodecError, TagCodec, encode_value
 from plant_sim.guard import Peer, WriteGuard
 
 __all__ = [

@@ -12,11 +12,11 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line, Profile, flow_derivative_m3_s2, pressure_profile
-from oilpipe.hydraulics.lumped import step_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line, Profile, flow_derivative_m3_s2, pressure_profile
+from oilline.hydraulics.lumped import step_flow
 
-__all__ = ["PlantOutputs", "Plant", "LumpedPlant", "make_plant", "ramp_speeds"]
+__all__ = ["PlantOutputs", "Plant", "LumpedPlant", "ramp_speeds"]
 
 
 @dataclass(frozen=True)
@@ -138,13 +138,3 @@ class LumpedPlant:
             head_flow_m3_s=q,  # rigid column: one flow along the whole line
         )
 
-
-def make_plant(config: PlantConfig, **kwargs) -> Plant:
-    """The plant model the config names (``plant_model``)."""
-    if config.plant_model == "lumped":
-        return LumpedPlant(config, **kwargs)
-    if config.plant_model == "moc":
-        from plant_sim.moc_plant import MocPlant  # the transient model is optional and heavier
-
-        return MocPlant(config, **kwargs)
-    raise ValueError(f"unknown plant_model {config.plant_model!r}")

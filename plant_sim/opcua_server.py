@@ -50,8 +50,8 @@ from asyncua.server.address_space import AttributeService
 from asyncua.server.internal_session import InternalSession
 from asyncua.server.user_managers import User, UserRole
 
-from oilpipe.tagcodec import CodecError, Reading, TagCodec, validate_command
-from oilpipe.tags import Tag
+from oilline.tagcodec import CodecError, Reading, TagCodec, validate_command
+from oilline.tags import Tag
 from plant_sim.guard import Peer, WriteGuard
 from plant_sim.modbus_server import CommandHandler, CommandRefused
 

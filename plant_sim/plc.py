@@ -50,7 +50,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, field_validator
 
-from oilpipe.config import (
+from oilline.config import (
     G_M_S2,
     ConfigError,
     Frozen,
@@ -59,7 +59,7 @@ from oilpipe.config import (
     default_config_dir,
     load_toml_model,
 )
-from oilpipe.tagcodec import counter_newer
+from oilline.tagcodec import counter_newer
 
 __all__ = [
     "PlcConfig",

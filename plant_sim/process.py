@@ -54,10 +54,16 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from oilpipe.config import ConfigError, PlantConfig, format_validation_error, load_plant_config
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_point_for_flow
-from oilpipe.scenarios import (
+from oilline.config import (
+    ConfigError,
+    PlantConfig,
+    format_validation_error,
+    load_plant_config,
+    one_line,
+)
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_point_for_flow
+from oilline.scenarios import (
     LocalStopEvent,
     PlantFaultEvent,
     Scenario,
@@ -66,9 +72,9 @@ from oilpipe.scenarios import (
     ViscosityStep,
     load_scenario,
 )
-from oilpipe.signals import measurement_names
-from oilpipe.tagcodec import TagCodec, float32_to_registers, next_counter, registers_to_float32
-from oilpipe.tags import TagTable, load_tag_table, station_tag
+from oilline.signals import measurement_names
+from oilline.tagcodec import TagCodec, float32_to_registers, next_counter, registers_to_float32
+from oilline.tags import TagTable, load_tag_table, station_tag
 from plant_sim.admin import (
     DEFAULT_ADMIN_PORT,
     AdminRequest,
@@ -92,7 +98,8 @@ from plant_sim.modbus_server import (
     TlsConfigError,
     TlsServerConfig,
 )
-from plant_sim.model import PlantOutputs, make_plant
+from plant_sim.model import PlantOutputs
+from plant_sim.plants import make_plant
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,
@@ -856,8 +863,6 @@ def run(args: argparse.Namespace) -> int:
         core, options = build(args)
         check_listen(options)
     except ConfigError as exc:
-        from oilpipe.cliutil import one_line
-
         print(one_line(str(exc)), file=sys.stderr)
         return 2
     return asyncio.run(_serve(core, options))

@@ -1,6 +1,6 @@
 """Field instruments: noise and faults between the true plant state and the tags.
 
-Signal names are the tag names of the tag table (``oilpipe.signals``). A reading is a float, NaN (the
+Signal names are the tag names of the tag table (``oilline.signals``). A reading is a float, NaN (the
 transmitter sends NaN), or ``None`` (no reading: dropout).
 """
 
@@ -11,9 +11,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from oilpipe.config import PipelineConfig
-from oilpipe.scenarios import NoiseConfig, SensorFaultEvent
-from oilpipe.signals import FLOW, HEAD_FLOW, TANK_PRESSURE, route_tag, station_tag
+from oilline.config import PipelineConfig
+from oilline.scenarios import NoiseConfig, SensorFaultEvent
+from oilline.signals import FLOW, HEAD_FLOW, TANK_PRESSURE, route_tag, station_tag
 from plant_sim.model import PlantOutputs
 
 __all__ = [

@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import pytest
 
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
 
 UNIT, INTEG, RT, SLOW = "unit", "integration", "realtime", "slow"
 
@@ -63,11 +63,13 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_safety_layer": (UNIT,),              # the safety layer against random controllers
     "test_safety_modes_validation": (UNIT,),   # clamp, mode machine, validation, start-up plans
     "test_tags": (UNIT,),                      # tag table and codec
+    "test_operator_script": (UNIT,),           # a scenario's operator events on a real control core
     "test_dispatch_units": (UNIT,),            # users, alarm book, dispatch config (no network)
     "test_shipped_historian": (UNIT, SLOW),    # historian export/info through the command; 11 s (6 tests)
     "test_shipped_watchdog": (UNIT,),          # the watchdog timer with an injected clock (+ one real run)
     "test_service_config": (UNIT,),            # service config, metrics page (+ a command, a real tick)
     # --- integration: real processes, servers, sockets over loopback, external tools
+    "test_architecture": (INTEG,),             # import-linter on the tree (a child process)
     "test_campaign": (INTEG,),                 # `oilpipe campaign` through the command
     "test_deploy": (INTEG,),                   # hadolint, check-jsonschema, kubectl kustomize
     "test_deploy_podman": (INTEG, SLOW),       # the manifests under podman kube play (root, podman); 204 s

@@ -15,16 +15,8 @@ import tomli_w
 
 from controller.lineup import LineupAnalysis
 from controller.settings import load_controller_settings
-from oilpipe.campaign import (
-    SPACE,
-    _without_none,
-    feasibility,
-    feasible_target,
-    judge,
-    sample_scenario,
-)
-from oilpipe.config import load_plant_config
-from oilpipe.scenarios import (
+from oilline.config import load_plant_config
+from oilline.scenarios import (
     NoiseConfig,
     Scenario,
     SensorFaultEvent,
@@ -32,6 +24,14 @@ from oilpipe.scenarios import (
     StationTripEvent,
     ViscosityStep,
     load_scenario,
+)
+from oilpipe.campaign import (
+    SPACE,
+    _without_none,
+    feasibility,
+    feasible_target,
+    judge,
+    sample_scenario,
 )
 from oilpipe.study import RunRecord
 

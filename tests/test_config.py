@@ -3,8 +3,8 @@
 import pytest
 
 from controller.settings import ControllerSettings, load_controller_settings
-from oilpipe.config import ConfigError, PlantConfig, load_plant_config, load_toml_model
-from oilpipe.scenarios import Scenario, builtin_scenarios, load_scenario
+from oilline.config import ConfigError, PlantConfig, load_plant_config, load_toml_model
+from oilline.scenarios import Scenario, builtin_scenarios, load_scenario
 
 
 def test_shipped_pipeline_file_is_the_study_default():

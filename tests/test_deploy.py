@@ -223,7 +223,7 @@ def test_deployed_commands_parse(argv):
 
 def test_container_configs_validate_and_fit_the_probes(rendered):
     from controller.service.config import load_service_config
-    from controller.service.dispatch_config import load_dispatch_config
+    from controller.service.dispatch.config import load_dispatch_config
 
     shipped = load_service_config(ROOT / "config" / "service.toml").telemetry.port
     svc = load_service_config(ROOT / "deploy" / "config" / "service.toml")

@@ -104,7 +104,7 @@ def _secret_files() -> dict[str, bytes]:
     from cryptography.hazmat.primitives.serialization import Encoding
     from cryptography.x509.oid import ExtendedKeyUsageOID
 
-    from controller.service.dispatch_users import UserRecord, hash_password, write_users
+    from controller.service.dispatch.users import UserRecord, hash_password, write_users
 
     def cert(cn: str, uri: str, ekus) -> tuple[bytes, bytes]:
         key = cert_gen.generate_private_key()

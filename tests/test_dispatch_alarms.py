@@ -11,7 +11,7 @@ from asyncua.ua.uaerrors import UaStatusCodeError
 from test_dispatch_harness import Rig, connect, pipeline_node
 
 from controller.modes import Mode
-from oilpipe.scenarios import SensorFaultEvent
+from oilline.scenarios import SensorFaultEvent
 
 ACK = ua.NodeId(ua.ObjectIds.AcknowledgeableConditionType_Acknowledge)
 

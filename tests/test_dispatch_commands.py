@@ -17,7 +17,7 @@ from asyncua.ua.uaerrors import UaStatusCodeError
 from test_dispatch_harness import Rig, connect, pipeline_node
 
 from controller.modes import Mode
-from oilpipe.scenarios import NoiseConfig
+from oilline.scenarios import NoiseConfig
 
 S = ua.StatusCodes
 

@@ -20,7 +20,7 @@ from test_service_support import (
     write_scenario,
 )
 
-from controller.service.dispatch_config import NAMESPACE_URI
+from controller.service.dispatch.config import NAMESPACE_URI
 
 
 def test_operator_setpoint_through_the_service_reaches_the_plant(procs, tmp_path):

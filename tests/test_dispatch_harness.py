@@ -27,19 +27,19 @@ from cryptography.x509.oid import ExtendedKeyUsageOID
 
 from controller.core import ControlCore, CycleResult
 from controller.modes import Mode
-from controller.service.dispatch import DispatchServer
-from controller.service.dispatch_config import DispatchConfig, load_dispatch_config
-from controller.service.dispatch_desk import OperatorDesk
-from controller.service.dispatch_users import UserRecord, hash_password, write_users
+from controller.service.dispatch.config import DispatchConfig, load_dispatch_config
+from controller.service.dispatch.desk import OperatorDesk
+from controller.service.dispatch.server import DispatchServer
+from controller.service.dispatch.users import UserRecord, hash_password, write_users
 from controller.service.handle import ControllerHandle
 from controller.settings import ControllerSettings
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
-from oilpipe.scenarios import NoiseConfig
-from oilpipe.signals import measurement_names
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.scenarios import NoiseConfig
+from oilline.signals import measurement_names
 from oilpipe.study import station_states
-from plant_sim.model import make_plant
+from plant_sim.plants import make_plant
 from plant_sim.plc import (
     StationCommand,
     StationPlcs,

@@ -1,6 +1,6 @@
 """The information model exported as NodeSet2 XML: valid against the published schema, and importable.
 
-``python -m controller.service.dispatch_nodeset`` (``oilpipe dispatch nodeset``) builds the address
+``python -m controller.service.dispatch.nodeset`` (``oilpipe dispatch nodeset``) builds the address
 space without a network and writes the namespace ``urn:oilpipe:controller``. The schema is the OPC
 Foundation's ``UANodeSet.xsd`` (``tests/schema/``, with its source and licence).
 """
@@ -16,10 +16,10 @@ from pathlib import Path
 import xmlschema
 from asyncua import Server, ua
 
-from controller.service.dispatch_alarms import alarm_definitions
-from controller.service.dispatch_config import NAMESPACE_URI, AlarmConfig
+from controller.service.dispatch.alarms import alarm_definitions
+from controller.service.dispatch.config import NAMESPACE_URI, AlarmConfig
 from controller.service.telemetry import package_version
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 XSD = Path(__file__).parent / "schema" / "UANodeSet.xsd"
@@ -28,7 +28,7 @@ NS = {"u": "http://opcfoundation.org/UA/2011/03/UANodeSet.xsd"}
 
 def test_nodeset_export_is_valid_and_importable(tmp_path):
     out = tmp_path / "oilpipe.NodeSet2.xml"
-    done = subprocess.run([sys.executable, "-m", "controller.service.dispatch_nodeset", "--out", str(out)],
+    done = subprocess.run([sys.executable, "-m", "controller.service.dispatch.nodeset", "--out", str(out)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "written to" in done.stdout

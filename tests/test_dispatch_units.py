@@ -10,10 +10,10 @@ import time
 
 import pytest
 
-from controller.service.dispatch_alarms import AlarmBook, AlarmDef, Verdict, _high
-from controller.service.dispatch_config import DispatchConfig, load_dispatch_config
-from controller.service.dispatch_space import unece_unit_id
-from controller.service.dispatch_users import (
+from controller.service.dispatch.alarms import AlarmBook, AlarmDef, Verdict, _high
+from controller.service.dispatch.config import DispatchConfig, load_dispatch_config
+from controller.service.dispatch.space import unece_unit_id
+from controller.service.dispatch.users import (
     UserRecord,
     UserStore,
     hash_password,
@@ -22,7 +22,7 @@ from controller.service.dispatch_users import (
     verify_password,
     write_users,
 )
-from oilpipe.config import ConfigError, default_config_dir
+from oilline.config import ConfigError, default_config_dir
 
 
 def test_password_hashes_verify_and_never_store_the_password():
@@ -171,11 +171,11 @@ def test_example_users_file_reads_and_lets_nobody_in(tmp_path):
 
 
 def test_every_variable_and_alarm_is_documented():
-    from controller.service.dispatch_alarms import alarm_definitions
-    from controller.service.dispatch_config import AlarmConfig
-    from controller.service.dispatch_space import pipeline_methods, pipeline_variables
+    from controller.service.dispatch.alarms import alarm_definitions
+    from controller.service.dispatch.config import AlarmConfig
+    from controller.service.dispatch.space import pipeline_methods, pipeline_variables
     from controller.validation import default_ranges
-    from oilpipe.config import PlantConfig
+    from oilline.config import PlantConfig
 
     doc = (default_config_dir().parent / "docs" / "dispatch-opcua.md").read_text()
     plant = PlantConfig()
@@ -195,7 +195,7 @@ def test_empty_trust_store_refuses_every_client_instead_of_crashing(tmp_path):
     from cryptography import x509
     from test_dispatch_harness import make_client_certificate
 
-    from controller.service.dispatch_security import ClientTrust
+    from controller.service.dispatch.security import ClientTrust
 
     cert_path, _ = make_client_certificate(tmp_path / "clients", "someone")
     cert = x509.load_der_x509_certificate(cert_path.read_bytes())

@@ -32,8 +32,8 @@ from test_service_support import CODEC, Proc, service_toml, wait_until, write_sc
 
 from controller.service.historian import read_cycles, read_events, read_measurements
 from controller.settings import load_controller_settings
-from oilpipe.config import PlantConfig
-from oilpipe.scenarios import load_scenario
+from oilline.config import PlantConfig
+from oilline.scenarios import load_scenario
 from oilpipe.study import evaluate, run_scenario
 from plant_sim.admin import admin_request
 

@@ -37,8 +37,8 @@ def _hil(tmp_path, *extra: str, duration: float = 600.0, report: bool = False
 
 def _offline(tmp_path, duration: float = 600.0):
     from controller.settings import load_controller_settings
-    from oilpipe.config import load_plant_config
-    from oilpipe.scenarios import load_scenario
+    from oilline.config import load_plant_config
+    from oilline.scenarios import load_scenario
     from oilpipe.study import evaluate, run_scenario
 
     sc = tmp_path / "short.toml"

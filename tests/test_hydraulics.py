@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from oilpipe.config import PumpCurve
-from oilpipe.hydraulics.friction import (
+from oilline.config import PumpCurve
+from oilline.hydraulics.friction import (
     RE_LAMINAR,
     RE_TURBULENT,
     colebrook,
@@ -16,10 +16,10 @@ from oilpipe.hydraulics.friction import (
     friction_gradient_pa_m,
     reynolds,
 )
-from oilpipe.hydraulics.line import driving_pressure_pa, flow_derivative_m3_s2, pressure_profile
-from oilpipe.hydraulics.lumped import step_flow
-from oilpipe.hydraulics.pump import pump_head_m, speed_for_pressure_rise, station_pressure_rise_pa
-from oilpipe.hydraulics.steady import feasible_flow_range, steady_flow, steady_point_for_flow
+from oilline.hydraulics.line import driving_pressure_pa, flow_derivative_m3_s2, pressure_profile
+from oilline.hydraulics.lumped import step_flow
+from oilline.hydraulics.pump import pump_head_m, speed_for_pressure_rise, station_pressure_rise_pa
+from oilline.hydraulics.steady import feasible_flow_range, steady_flow, steady_point_for_flow
 
 D, EPS, RHO = 0.72, 0.046e-3, 870.0
 
@@ -148,7 +148,7 @@ def test_dynamics_reach_the_steady_flow_and_time_constant(line):
     # With lambda falling with Re the friction grows slower than Q^2: the true time constant is longer.
     slope = (driving_pressure_pa(line, q0 + 1e-5, n0, 4e-6) - driving_pressure_pa(line, q0 - 1e-5, n0, 4e-6)) / 2e-5
     # Exact: d/dQ [lambda(Re) k Q^2] = k (2 lambda Q + Q^2 dlambda/dRe dRe/dQ), Colebrook slope implicit.
-    from oilpipe.hydraulics.friction import _colebrook_slope
+    from oilline.hydraulics.friction import _colebrook_slope
 
     area = math.pi * D**2 / 4
     re = reynolds(q0, D, 4e-6)

@@ -11,10 +11,10 @@ import pytest
 
 from controller.lineup import VISCOSITY_BUCKET, LineupAnalysis, LineupMap
 from controller.settings import load_controller_settings
-from oilpipe.config import load_plant_config
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow
-from oilpipe.scenarios import (
+from oilline.config import load_plant_config
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow
+from oilline.scenarios import (
     CommandEvent,
     LineupEvent,
     NoiseConfig,
@@ -238,7 +238,7 @@ def test_a_change_that_starts_a_station_waits_for_its_rise_and_starts_from_the_a
     rises until it can (the lead), and it starts from the speeds applied, not from the map's for the flow."""
     from controller.lineup_plan import LineupPlanner
     from controller.split import SplitMap
-    from oilpipe.hydraulics.pump import speed_for_pressure_rise
+    from oilline.hydraulics.pump import speed_for_pressure_rise
 
     nu = _bucket(7e-6)
     planner = LineupPlanner(analysis, SplitMap(PLANT), SETTINGS.lineup, cycle_s=2.0)

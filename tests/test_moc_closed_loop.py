@@ -17,11 +17,12 @@ from controller.mpc.design_model import linearise_exact
 from controller.mpc.settings import AdaptiveMpcSettings, WaveSettings
 from controller.mpc.wave_model import WaveModel
 from controller.mpc.wave_mpc import WaveMpc
+from controller.registry import make_operating_controller
 from controller.settings import ControllerSettings, load_controller_settings
-from oilpipe.config import PlantConfig, default_config_dir
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
-from oilpipe.scenarios import Scenario, load_scenario
+from oilline.config import PlantConfig, default_config_dir
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.scenarios import Scenario, load_scenario
 from oilpipe.study import evaluate, run_scenario
 from plant_sim.moc_plant import MocPlant
 
@@ -118,18 +119,22 @@ def test_no_controller_can_hold_the_band_at_the_tank_farm_meter(point):
 def test_wave_design_is_off_by_default_and_selected_by_the_setting():
     assert not WaveSettings().enabled
     assert not ControllerSettings().adaptive.wave.enabled
-    assert type(AdaptiveMpc(CFG, AdaptiveMpcSettings(), 2.0)) is AdaptiveMpc
+    default = ControllerSettings()
+    assert type(make_operating_controller("mpc", CFG, default, 2.0, 0.55)) is AdaptiveMpc
     moc = _settings("controller-moc.toml")
     assert moc.adaptive.wave.enabled and moc.pid.dead_time_s == 167.0
-    ctl = AdaptiveMpc(CFG, moc.adaptive, 2.0)
-    assert isinstance(ctl, WaveMpc) and ctl.name == "mpc"
+    ctl = make_operating_controller("mpc", CFG, moc, 2.0, 0.55)
+    assert type(ctl) is WaveMpc and ctl.name == "mpc"
+    # The lumped design refuses settings that ask for the wave design rather than ignore them.
+    with pytest.raises(ValueError, match="adaptive.wave.enabled"):
+        AdaptiveMpc(CFG, moc.adaptive, 2.0)
     for name in ("paper-moc", "pump-trip", "emergency-shutdown"):
         assert load_scenario(name).controller_config == "controller-moc.toml"
 
 
 def test_horizon_shorter_than_the_wave_delay_is_refused(point):
     s = AdaptiveMpcSettings(wave=WaveSettings(enabled=True, prediction_horizon=60))
-    ctl = AdaptiveMpc(CFG, s, 2.0)
+    ctl = WaveMpc(CFG, s, 2.0)
     with pytest.raises(ValueError, match="longest wave delay"):
         ctl._build_model(0.55, NU0)
 

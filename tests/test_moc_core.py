@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from oilpipe.config import G_M_S2, PumpCurve
-from oilpipe.hydraulics.friction import friction_gradient_array_pa_m
+from oilline.config import G_M_S2, PumpCurve
+from oilline.hydraulics.friction import friction_gradient_array_pa_m
 from plant_sim.moc import (
     FlowBoundary,
     MocConfig,

@@ -7,13 +7,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import BAR, Line, Profile, pressure_profile
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
-from oilpipe.signals import measurement_names
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import BAR, Line, Profile, pressure_profile
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.signals import measurement_names
 from plant_sim.moc import MocConfig
 from plant_sim.moc_plant import MocPlant, lumped_profile_on_grid
-from plant_sim.model import LumpedPlant, PlantOutputs, make_plant
+from plant_sim.model import LumpedPlant, PlantOutputs
+from plant_sim.plants import make_plant
 from plant_sim.sensors import true_signals
 
 CFG = PlantConfig()

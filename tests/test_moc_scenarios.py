@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from oilpipe.config import PlantConfig
-from oilpipe.scenarios import CommandEvent, StationTripEvent, builtin_scenarios, load_scenario
+from oilline.config import PlantConfig
+from oilline.scenarios import CommandEvent, StationTripEvent, builtin_scenarios, load_scenario
 
 STATIONS = {s.name for s in PlantConfig().pipeline.stations}
 

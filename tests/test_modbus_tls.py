@@ -48,7 +48,7 @@ from controller.service.config import load_service_config
 from controller.service.historian import read_cycles
 from controller.service.io_modbus import ModbusDriver, client_ssl_context
 from controller.service.tagio import LinkError
-from oilpipe.config import ConfigError
+from oilline.config import ConfigError
 from plant_sim.eventlog import EventLog
 from plant_sim.guard import WriteGuard
 from plant_sim.modbus_server import (

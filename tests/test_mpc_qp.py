@@ -18,7 +18,7 @@ from controller.mpc.qp import (
 )
 from controller.mpc.settings import MpcSettings
 from controller.mpc.target import steady_target
-from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
+from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
 
 
 def _study_model(a=0.8739, b=0.0385) -> DesignModel:
@@ -47,7 +47,7 @@ def test_study_formula_19_against_exact_linearisation(line):
     # Exact slope (friction 2 K_h L Q with the Reynolds dependence of lambda): about 28 s.
     assert 26.0 < exact.time_constant_s < 29.0
     # Consistency: the exact T from a numerical step of the nonlinear model (12).
-    from oilpipe.hydraulics.lumped import step_flow
+    from oilline.hydraulics.lumped import step_flow
 
     dn = 1e-3
     q1 = step_flow(line, 0.55, sp.speeds, (sp.speeds[0] + dn, sp.speeds[1]), 4e-6, 2.0, 40)
@@ -131,8 +131,8 @@ def test_solution_meets_every_constraint_at_the_limits(line):
 
 def test_infeasible_limit_is_softened_and_the_slack_reports_it(line):
     """A suction minimum no split can meet (20 bar): the QP still solves and the slack says by how much."""
-    from oilpipe.config import PlantConfig, Station
-    from oilpipe.hydraulics.line import Line
+    from oilline.config import PlantConfig, Station
+    from oilline.hydraulics.line import Line
 
     base = PlantConfig()
     st = base.pipeline.stations

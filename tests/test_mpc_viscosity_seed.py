@@ -16,9 +16,9 @@ from controller.mpc.adaptive import AdaptiveMpc
 from controller.mpc.design_model import viscosity_from_balance
 from controller.mpc.settings import AdaptiveMpcSettings, MpcSettings
 from controller.mpc.viscosity_seed import ViscositySeed
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_point_for_flow
 from plant_sim.model import LumpedPlant
 
 CFG = PlantConfig()

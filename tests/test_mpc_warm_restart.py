@@ -7,9 +7,9 @@ import pytest
 from controller.base import ProcessValues
 from controller.mpc.adaptive import AdaptiveMpc
 from controller.settings import ControllerSettings
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
 from plant_sim.model import LumpedPlant
 
 CFG = PlantConfig()

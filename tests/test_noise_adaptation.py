@@ -8,8 +8,8 @@ import pytest
 
 from controller.mpc.kalman import NoiseEstimator
 from controller.settings import load_controller_settings
-from oilpipe.config import load_plant_config
-from oilpipe.scenarios import (
+from oilline.config import load_plant_config
+from oilline.scenarios import (
     ModeEvent,
     NoiseConfig,
     Scenario,

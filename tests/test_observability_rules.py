@@ -33,8 +33,8 @@ from test_service_support import (
 )
 
 from controller.service.config import load_service_config
-from controller.service.dispatch_config import load_dispatch_config
-from oilpipe.config import load_plant_config
+from controller.service.dispatch.config import load_dispatch_config
+from oilline.config import load_plant_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -243,7 +243,7 @@ def test_dashboard_shows_what_it_must_against_the_configured_limits():
 @pytest.fixture(scope="module")
 def exposition(tmp_path_factory):
     """The parsed ``/metrics`` page of a real service with its dispatch server, after its first cycles."""
-    from controller.service.dispatch_security import ensure_server_certificate
+    from controller.service.dispatch.security import ensure_server_certificate
 
     tmp = tmp_path_factory.mktemp("observability")
     procs = ProcessSet(tmp)

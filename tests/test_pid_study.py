@@ -11,8 +11,8 @@ import pytest
 from controller.pid import simc_tuning
 from controller.settings import ControllerSettings, PidSettings
 from controller.split import SplitMap
-from oilpipe.config import PlantConfig
-from oilpipe.scenarios import load_scenario
+from oilline.config import PlantConfig
+from oilline.scenarios import load_scenario
 from oilpipe.study import evaluate, run_scenario
 
 METRIC_KEYS = {

@@ -24,10 +24,10 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 from pyModbusTCP.client import ModbusClient
 
-from oilpipe.config import load_plant_config
-from oilpipe.scenarios import load_scenario
-from oilpipe.tagcodec import Reading, TagCodec, next_counter
-from oilpipe.tags import Tag, load_tag_table
+from oilline.config import load_plant_config
+from oilline.scenarios import load_scenario
+from oilline.tagcodec import Reading, TagCodec, next_counter
+from oilline.tags import Tag, load_tag_table
 from plant_sim.admin import admin_request
 from plant_sim.plc import load_plc_config
 from plant_sim.process import PlantCore
@@ -186,7 +186,7 @@ def twin(scenario: str, seed: int | None = None) -> PlantCore:
 
 
 def doc_decode(tag: Tag, regs: list[int]) -> float:
-    """Decoding as docs/register-map.md states it, independent of oilpipe.tagcodec."""
+    """Decoding as docs/register-map.md states it, independent of oilline.tagcodec."""
     if tag.type == "float32":
         return struct.unpack(">f", struct.pack(">HH", regs[0], regs[1]))[0]
     if tag.type == "uint32":

@@ -25,7 +25,7 @@ from test_plant_process import (
 )
 from test_service_support import wait_until
 
-from oilpipe.tagcodec import NAN_REGISTERS, OVER_RANGE_REGISTERS
+from oilline.tagcodec import NAN_REGISTERS, OVER_RANGE_REGISTERS
 from plant_sim.sensors import true_signals
 
 

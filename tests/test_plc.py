@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import pytest
 
-from oilpipe.config import ConfigError, PlantConfig
+from oilline.config import ConfigError, PlantConfig
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,

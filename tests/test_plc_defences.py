@@ -11,12 +11,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oilpipe.config import ConfigError, PlantConfig, load_plant_config
-from oilpipe.hydraulics.line import Line, flow_derivative_m3_s2, pressure_profile
-from oilpipe.hydraulics.steady import steady_point_for_flow
-from oilpipe.scenarios import NoiseConfig
-from oilpipe.signals import HEAD_FLOW, measurement_names
-from oilpipe.tagcodec import counter_newer, next_counter
+from oilline.config import ConfigError, PlantConfig, load_plant_config
+from oilline.hydraulics.line import Line, flow_derivative_m3_s2, pressure_profile
+from oilline.hydraulics.steady import steady_point_for_flow
+from oilline.scenarios import NoiseConfig
+from oilline.signals import HEAD_FLOW, measurement_names
+from oilline.tagcodec import counter_newer, next_counter
 from plant_sim.model import LumpedPlant
 from plant_sim.plc import (
     PlcConfig,
@@ -300,7 +300,7 @@ def test_local_stop_latches_refuses_run_and_releases():
 
 
 def test_status_word_bits_include_the_local_stop():
-    from oilpipe.tags import load_tag_table
+    from oilline.tags import load_tag_table
 
     table = load_tag_table()
     for st in ("nps1", "nps2"):
@@ -353,7 +353,7 @@ def test_head_meter_has_its_own_noise_stream_and_leaves_the_others_bit_identical
 
 def test_the_offline_study_applies_local_stop_events():
     from controller.settings import load_controller_settings
-    from oilpipe.scenarios import Scenario
+    from oilline.scenarios import Scenario
     from oilpipe.study import run_scenario
 
     sc = Scenario.model_validate({

@@ -34,8 +34,8 @@ from test_plant_process import (
 )
 from test_service_support import wait_until
 
-from oilpipe.config import load_plant_config
-from oilpipe.tagcodec import next_counter
+from oilline.config import load_plant_config
+from oilline.tagcodec import next_counter
 
 ROGUE = "127.0.0.2"
 CFG = load_plant_config()

@@ -15,10 +15,10 @@ import pytest
 
 from controller.redundancy import LineObservationModel, Reconciler, _kind
 from controller.settings import RedundancySettings
-from oilpipe.config import PipelineConfig, PlantConfig, PumpCurve, Station
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
-from oilpipe.signals import HEAD_FLOW
+from oilline.config import PipelineConfig, PlantConfig, PumpCurve, Station
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.signals import HEAD_FLOW
 from plant_sim.model import LumpedPlant
 from plant_sim.sensors import true_signals
 

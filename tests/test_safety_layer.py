@@ -18,9 +18,9 @@ from controller.safety import SpeedLimits, clamp_speeds
 from controller.safety_layer import SafetyLayer
 from controller.settings import SafetySettings, ValidationSettings
 from controller.validation import Validator
-from oilpipe.config import PipelineConfig, PlantConfig, PumpCurve, Station
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow, steady_point_for_flow
+from oilline.config import PipelineConfig, PlantConfig, PumpCurve, Station
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
 from plant_sim.model import LumpedPlant
 from plant_sim.sensors import true_signals
 

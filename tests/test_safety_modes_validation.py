@@ -11,10 +11,10 @@ from controller.settings import StartupSettings, ValidationSettings
 from controller.split import SplitMap
 from controller.startup import startup_plan, stop_plan
 from controller.validation import Validator
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import steady_flow
-from oilpipe.signals import measurement_names
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import steady_flow
+from oilline.signals import measurement_names
 from plant_sim.model import LumpedPlant
 from plant_sim.sensors import true_signals
 

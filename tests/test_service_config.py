@@ -12,8 +12,8 @@ from controller.modes import Mode
 from controller.service.config import ServiceConfig, load_service_config
 from controller.service.cycle import DeadlineTicker
 from controller.service.telemetry import ServiceMetrics
+from oilline.config import ConfigError, default_config_dir
 from oilpipe.cli import build_parser
-from oilpipe.config import ConfigError, default_config_dir
 
 ROOT = default_config_dir().parent
 
@@ -171,7 +171,7 @@ def test_warm_restart_state_round_trip_and_age(tmp_path):
     from controller.core import ControlCore
     from controller.service.persist import capture_state, load_state, save_state
     from controller.settings import ControllerSettings
-    from oilpipe.config import PlantConfig
+    from oilline.config import PlantConfig
 
     core = ControlCore(PlantConfig(), ControllerSettings(), 2.0, 0.6, operating="pid")
     core.take_over((0.8, 0.55), (True, True), Mode.AUTO, 10.0)

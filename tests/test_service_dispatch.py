@@ -9,8 +9,8 @@ import socket
 from asyncua import Client, ua
 from test_service_support import free_port, service_toml, wait_until, write_scenario
 
-from controller.service.dispatch_config import NAMESPACE_URI
-from controller.service.dispatch_security import ensure_server_certificate
+from controller.service.dispatch.config import NAMESPACE_URI
+from controller.service.dispatch.security import ensure_server_certificate
 from controller.service.historian import read_cycles, read_events
 
 

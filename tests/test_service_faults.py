@@ -26,10 +26,10 @@ from controller.service.historian import (
     read_events,
     read_measurements,
     read_runs,
-    replay_study_record,
 )
-from oilpipe.config import PlantConfig
-from oilpipe.scenarios import load_scenario
+from oilline.config import PlantConfig
+from oilline.scenarios import load_scenario
+from oilpipe.replay import replay_study_record
 from oilpipe.study import evaluate
 
 PLANT = PlantConfig()

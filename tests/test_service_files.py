@@ -22,7 +22,7 @@ from test_service_support import ROOT, ProcessSet, read_plant, service_toml, wri
 
 from controller.service.historian import read_cycles, read_events, read_runs
 from controller.service.persist import load_state, move_aside
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 PLANT = PlantConfig()
 CYCLES = 12

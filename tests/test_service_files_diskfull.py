@@ -35,8 +35,8 @@ from test_service_support import (
     write_scenario,
 )
 
-from controller.service.dispatch_config import NAMESPACE_URI
-from controller.service.dispatch_security import ensure_server_certificate
+from controller.service.dispatch.config import NAMESPACE_URI
+from controller.service.dispatch.security import ensure_server_certificate
 from controller.service.historian import read_cycles, read_events
 
 BACKLOG_ROWS = 40

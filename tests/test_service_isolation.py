@@ -39,7 +39,7 @@ from test_service_support import (
     write_scenario,
 )
 
-from controller.service.dispatch_config import NAMESPACE_URI
+from controller.service.dispatch.config import NAMESPACE_URI
 from controller.service.historian import read_cycles, read_events
 
 

@@ -15,10 +15,11 @@ import math
 import pytest
 from test_service_support import ProcessSet, free_port, service_toml, write_scenario
 
-from controller.service.historian import read_cycles, read_runs, replay_study_record
+from controller.service.historian import read_cycles, read_runs
 from controller.settings import ControllerSettings
-from oilpipe.config import PlantConfig
-from oilpipe.scenarios import load_scenario
+from oilline.config import PlantConfig
+from oilline.scenarios import load_scenario
+from oilpipe.replay import replay_study_record
 from oilpipe.study import evaluate, run_scenario
 
 COMPARED = (

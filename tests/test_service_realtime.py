@@ -24,7 +24,7 @@ from test_service_support import (
 )
 
 from controller.service.historian import read_cycles, read_events, read_measurements
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 SCALE = 10.0
 WALL_CYCLE_S = 2.0 / SCALE

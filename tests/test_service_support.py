@@ -24,8 +24,8 @@ from pathlib import Path
 
 from pymodbus.client import ModbusTcpClient
 
-from oilpipe.tagcodec import TagCodec
-from oilpipe.tags import load_tag_table
+from oilline.tagcodec import TagCodec
+from oilline.tags import load_tag_table
 from plant_sim.admin import admin_request
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,7 @@ import sys
 import pytest
 from shipped_support import Proc, free_port, read_jsonl, steady_scenario, wait_until
 
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,

@@ -28,9 +28,9 @@ def test_an_installed_wheel_works_without_the_repository(tmp_path):
     assert built.returncode == 0, built.stdout[-3000:] + built.stderr[-3000:]
     [wheel] = dist.glob("oilpipe-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    shipped = {f"oilpipe/defaults/{p.relative_to(ROOT / 'config')}" for p in (ROOT / "config").rglob("*.toml")}
+    shipped = {f"oilline/defaults/{p.relative_to(ROOT / 'config')}" for p in (ROOT / "config").rglob("*.toml")}
     assert shipped <= names, sorted(shipped - names)
-    assert "oilpipe/defaults/scenarios/paper.toml" in names and not any(n.startswith("bench/") for n in names)
+    assert "oilline/defaults/scenarios/paper.toml" in names and not any(n.startswith("bench/") for n in names)
 
     venv = tmp_path / "venv"
     assert _run([sys.executable, "-m", "venv", str(venv)], tmp_path, env).returncode == 0
@@ -45,7 +45,7 @@ def test_an_installed_wheel_works_without_the_repository(tmp_path):
     elsewhere.mkdir()
     oilpipe = str(venv / "bin" / "oilpipe")
 
-    where = _run([str(py), "-c", "import oilpipe.config as c; print(c.default_config_dir(), c.__file__)"],
+    where = _run([str(py), "-c", "import oilline.config as c; print(c.default_config_dir(), c.__file__)"],
                  elsewhere, env)
     assert where.returncode == 0 and "defaults" in where.stdout, where.stdout + where.stderr
     assert all(part.startswith(str(venv)) for part in where.stdout.split()), where.stdout  # not the repository's

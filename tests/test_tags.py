@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from oilpipe.config import ConfigError, PlantConfig, load_plant_config
-from oilpipe.scenarios import FAULT_KINDS
-from oilpipe.signals import measurement_names
-from oilpipe.tagcodec import (
+from oilline.config import ConfigError, PlantConfig, load_plant_config
+from oilline.scenarios import FAULT_KINDS
+from oilline.signals import measurement_names
+from oilline.tagcodec import (
     NAN_REGISTERS,
     OVER_RANGE_REGISTERS,
     UNDER_RANGE_REGISTERS,
@@ -25,7 +25,7 @@ from oilpipe.tagcodec import (
     next_counter,
     validate_command,
 )
-from oilpipe.tags import TagTable, load_tag_table, main, render_register_map
+from oilline.tags import TagTable, load_tag_table, main, render_register_map
 from plant_sim.admin import SensorFaultRequest
 from plant_sim.process import check_tag_table
 
@@ -151,9 +151,9 @@ def test_measurement_without_quality_bit_is_refused(tmp_path):
 
 
 def test_register_map_document_is_fresh(table):
-    assert DOC.exists(), "docs/register-map.md missing: python -m oilpipe.tags --write docs/register-map.md"
+    assert DOC.exists(), "docs/register-map.md missing: python -m oilline.tags --write docs/register-map.md"
     assert DOC.read_text(encoding="utf-8") == render_register_map(table), (
-        "docs/register-map.md is stale: python -m oilpipe.tags --write docs/register-map.md"
+        "docs/register-map.md is stale: python -m oilline.tags --write docs/register-map.md"
     )
     assert main(["--check", str(DOC)]) == 0
 

@@ -56,9 +56,9 @@ from controller.mpc.step import command_step, target_step
 from controller.mpc.target import SteadyTarget
 from controller.mpc.viscosity_seed import ViscositySeed
 from controller.safety import SpeedLimits
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
 
 __all__ = ["AdaptiveMpc"]
 
@@ -92,18 +92,12 @@ class AdaptiveMpc:
 
     name = "mpc"
 
-    def __new__(cls, plant_config: PlantConfig | None = None, settings: AdaptiveMpcSettings | None = None,
-                cycle_s: float | None = None):
-        # ``[adaptive.wave] enabled`` selects the wave design model (controller.mpc.wave_mpc): the
-        # same contract, for a plant whose meter sees the stations through pressure waves. (The
-        # defaults keep copy and pickle, which call __new__ without arguments, working.)
-        if cls is AdaptiveMpc and settings is not None and settings.wave.enabled:
-            from controller.mpc.wave_mpc import WaveMpc
-
-            return WaveMpc(plant_config, settings, cycle_s)
-        return super().__new__(cls)
-
     def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
+        if settings.wave.enabled:
+            # The settings ask for the wave design (controller.mpc.wave_mpc.WaveMpc), which the registry
+            # builds; this lumped design would silently ignore them.
+            raise ValueError("adaptive.wave.enabled selects the wave design: build it with "
+                             "controller.registry.make_operating_controller (or WaveMpc)")
         if len(plant_config.pipeline.stations) != 2:
             raise ValueError("AdaptiveMpc is designed for a line with two stations")
         self.config = plant_config

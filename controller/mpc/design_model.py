@@ -17,7 +17,7 @@ curves, nominal viscosity), never from the plant object:
    tracking); 0 at an operating point. d is the disturbance state.
 
 2. ``PressureMap``: every monitored pressure as c + alpha r1 + beta r2 in the
-   two stations' rises. In the rigid-column model (``oilpipe.hydraulics.line``)
+   two stations' rises. In the rigid-column model (``oilline.hydraulics.line``)
    the friction and the inertial term are both spread uniformly along the
    line and their sum equals sum(r) - static, so the friction cancels out of
    every pressure: pressures depend on the speeds and the flow (through the
@@ -34,7 +34,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from oilpipe.hydraulics.line import BAR, Line, driving_pressure_pa
+from oilline.hydraulics.line import BAR, Line, driving_pressure_pa
 
 __all__ = [
     "DesignModel",

@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from oilpipe.config import Frozen
+from oilline.config import Frozen
 
 __all__ = [
     "KalmanSettings",

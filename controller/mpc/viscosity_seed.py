@@ -35,7 +35,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from controller.mpc.design_model import viscosity_from_balance
-from oilpipe.hydraulics.line import Line
+from oilline.hydraulics.line import Line
 
 __all__ = ["ViscositySeed"]
 

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from oilpipe.hydraulics.line import Line
+from oilline.hydraulics.line import Line
 
 __all__ = ["WaveGrid", "WaveModel"]
 

@@ -65,9 +65,9 @@ from controller.mpc.step import command_step, target_step
 from controller.mpc.target import SteadyTarget
 from controller.mpc.wave_model import WaveModel
 from controller.safety import SpeedLimits
-from oilpipe.config import PlantConfig
-from oilpipe.hydraulics.line import Line
-from oilpipe.hydraulics.steady import feasible_flow_range, steady_point_for_flow
+from oilline.config import PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
 
 __all__ = ["WaveKalman", "WaveMpc", "WaveSolution"]
 

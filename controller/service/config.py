@@ -2,7 +2,7 @@
 
 Frozen pydantic models with ``extra="forbid"``: a misspelt key is an error
 that names the field, the value and the allowed range
-(:class:`oilpipe.config.ConfigError`). Paths are taken relative to the
+(:class:`oilline.config.ConfigError`). Paths are taken relative to the
 working directory. Command-line options override single keys before
 validation (:func:`load_service_config`), so an override is checked exactly
 like the file.
@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from oilpipe.config import ConfigError, Frozen, read_toml, validate_model
+from oilline.config import ConfigError, Frozen, read_toml, validate_model
 
 __all__ = [
     "PlantTlsConfig",
@@ -189,7 +189,7 @@ class TelemetryConfig(Frozen):
 
 
 class DispatchConfig(Frozen):
-    """The operators' OPC UA server (``controller.service.dispatch``) and the telemetry HTTP server.
+    """The operators' OPC UA server (``controller.service.dispatch.server``) and the telemetry HTTP server.
 
     Both run in the dispatch process, which the service starts, watches and
     restarts; the cycle runs in the service's own process and never waits for it.

@@ -41,22 +41,23 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 from controller.core import ControlCore, CycleResult
 from controller.modes import Mode, Transition
 from controller.safety import is_finite_speeds
+from controller.script import OperatorScript, ScriptAction
 from controller.service.config import ServiceConfig
 from controller.service.handle import ControllerHandle
 from controller.service.historian import CycleRow, Event, Historian
 from controller.service.persist import capture_state, save_state
 from controller.service.tagio import TagInterface
 from controller.service.telemetry import ServiceMetrics
-from oilpipe.scenarios import CommandEvent, LineupEvent, ManualSpeedEvent, ModeEvent, Scenario
-from oilpipe.signals import station_tag
-from oilpipe.tagcodec import next_counter
+from oilline.signals import station_tag
+from oilline.tagcodec import next_counter
 
-__all__ = ["DeadlineTicker", "PlantView", "OperatorScript", "CycleOutcome", "ControlCycle", "MODE_REMOTE"]
+__all__ = ["DeadlineTicker", "PlantView", "CycleOutcome", "ControlCycle", "DispatchHook", "MODE_REMOTE",
+           "script_event"]
 
 log = logging.getLogger("controller.service.cycle")
 
@@ -66,6 +67,27 @@ OVERRUN_FRACTION = 0.1
 """A cycle that starts more than this share of the period after its deadline is an overrun."""
 PRE_WAKE_S = 0.02
 """The long wait of a cycle ends this long before the deadline; a short wait ends it on time. [s]"""
+
+
+class DispatchHook(Protocol):
+    """What the cycle asks of the dispatch side (:class:`controller.service.dispatch.supervisor.DispatchSupervisor`):
+    every call returns at once, whatever the dispatch process does."""
+
+    def new_window(self) -> None:
+        """A cycle starts: the per-cycle budgets of what the dispatch process may cost are refilled."""
+
+    def set_plant_link(self, ok: bool) -> None:
+        """Whether the cycle reads the plant."""
+
+    def set_historian_fault(self, message: str, cause: str = "") -> None:
+        """The historian's (or the warm-restart state's) fault as the operators see it; "" when it cleared."""
+
+    def publish(self, result: CycleResult | None, events: list[Event]) -> None:
+        """The dispatch alarms judged on this cycle (the last result when this one has none) and its events."""
+
+    def end_of_cycle(self, cycle_no: int, result: CycleResult | None, station_states: dict[str, dict[str, bool]],
+                     service_alarms: list[str]) -> None:
+        """The cycle's snapshot to the dispatch process, sent last."""
 
 
 class DeadlineTicker:
@@ -166,59 +188,17 @@ class PlantView:
         )
 
 
-class OperatorScript:
-    """The operator side of a scenario, as the offline study applies it: start, setpoints, mode events.
-
-    Events before ``from_t_s`` (the plant time when the service started) are
-    history and do not fire again after a warm restart.
-    """
-
-    def __init__(self, scenario: Scenario, from_t_s: float, stations: list[str]):
-        self.scenario = scenario
-        self.stations = [s.lower() for s in stations]
-        events: list = [e for e in scenario.events
-                        if isinstance(e, ModeEvent | ManualSpeedEvent | CommandEvent | LineupEvent)]
-        if scenario.start_from_rest:
-            events.append(CommandEvent(t_s=0.0, command="start"))
-        self.events = sorted((e for e in events if e.t_s >= from_t_s - 1e-9), key=lambda e: e.t_s)
-        self._last_setpoint: float | None = None
-
-    @property
-    def done_at_s(self) -> float:
-        """Plant time of the scenario's last cycle. [s]"""
-        return (self.scenario.cycles - 1) * self.scenario.cycle_s
-
-    def apply(self, core: ControlCore, t_plant: float, t_core: float, events: list[Event]) -> None:
-        sp = self.scenario.setpoint_at(t_plant)
-        if sp != self._last_setpoint:
-            self._last_setpoint = sp
-            if sp != core.op.setpoint_m3_s:
-                try:
-                    core.set_setpoint(sp)
-                    events.append(Event("operator_write", f"setpoint = {sp}", t_core, "scenario", "scenario",
-                                        {"action": "setpoint", "value": sp, "accepted": True}))
-                except ValueError as exc:
-                    events.append(Event("operator_write", f"setpoint refused: {exc}", t_core, "scenario", "scenario",
-                                        {"action": "setpoint", "value": sp, "accepted": False}))
-        while self.events and self.events[0].t_s <= t_plant + 1e-9:
-            ev = self.events.pop(0)
-            try:
-                if isinstance(ev, ModeEvent):
-                    core.command(ev.mode, t_core, user="scenario")
-                    what = ev.mode
-                elif isinstance(ev, CommandEvent):
-                    core.command(ev.command, t_core, user="scenario")
-                    what = ev.command
-                elif isinstance(ev, LineupEvent):
-                    what = f"line-up {core.apply_lineup(t_core, user='scenario', lineup=ev.stations or None)}"
-                else:
-                    core.set_manual_speed(self.stations.index(ev.station.lower()), ev.speed)
-                    what = f"manual_speed {ev.station} = {ev.speed}"
-                events.append(Event("operator_write", what, t_core, "scenario", "scenario",
-                                    {"action": ev.kind, "accepted": True}))
-            except (PermissionError, ValueError) as exc:
-                events.append(Event("operator_write", f"{ev.kind} refused: {exc}", t_core, "scenario", "scenario",
-                                    {"action": ev.kind, "accepted": False}))
+def script_event(action: ScriptAction, t_s: float) -> Event:
+    """A scenario's operator action as the historian records an operator's write."""
+    data: dict[str, Any] = {"action": action.kind, "accepted": action.accepted}
+    if action.kind == "setpoint":
+        data["value"] = action.value
+        text = action.what if action.accepted else f"setpoint refused: {action.error}"
+    elif action.accepted:
+        text = f"line-up {action.what}" if action.kind == "lineup" else action.what
+    else:
+        text = f"{action.kind} refused: {action.error}"
+    return Event("operator_write", text, t_s, "scenario", "scenario", data)
 
 
 @dataclass
@@ -246,7 +226,7 @@ class ControlCycle:
         metrics: ServiceMetrics,
         historian: Historian | None = None,
         script: OperatorScript | None = None,
-        dispatch: Any = None,
+        dispatch: DispatchHook | None = None,
         heartbeat: int = 0,
     ):
         self.core = core
@@ -383,7 +363,7 @@ class ControlCycle:
 
     async def run_once(self, scheduled_s: float, start_lag_s: float = 0.0, overrun: bool = False) -> CycleOutcome:
         cfg = self.cfg
-        if self.dispatch is not None and hasattr(self.dispatch, "new_window"):
+        if self.dispatch is not None:
             self.dispatch.new_window()  # the channel's per-cycle budget: what the dispatch process may cost
         events, self._pending_events = self._pending_events, []
         stages: dict[str, float] = {}
@@ -436,7 +416,7 @@ class ControlCycle:
             if not busy:
                 self.handle.apply_pending(t_s, cfg.cycle.cycle_s)
                 if self.script is not None and view is not None:
-                    self.script.apply(self.core, view.plant_time_s, t_s, events)
+                    events += [script_event(a, t_s) for a in self.script.apply(self.core, view.plant_time_s, t_s)]
             readings: dict = self.tagio.measurements()
             if view is not None:
                 readings.update(view.states(self.stations))  # running, tripped, local mode, cut-back
@@ -515,15 +495,14 @@ class ControlCycle:
         """The dispatch alarms are judged on every cycle (the last result when this one has none); their
         changes are this cycle's events. Nothing here waits for the dispatch process."""
         try:
-            if hasattr(self.dispatch, "set_plant_link"):
-                self.dispatch.set_plant_link(link_up)
+            self.dispatch.set_plant_link(link_up)
             self.dispatch.publish(result, events)
         except Exception:  # the operators' side must never stop the control cycle
             log.exception("dispatch publish failed")
 
     def _send_snapshot(self, result: CycleResult | None) -> None:
         """The cycle's snapshot (values, alarms, metrics) to the dispatch process, last: it never waits."""
-        if self.dispatch is None or not hasattr(self.dispatch, "end_of_cycle"):
+        if self.dispatch is None:
             return
         v = self._last_view
         states = {} if v is None else {name: {"running": v.running[k], "local_mode": v.local[k],
@@ -585,7 +564,7 @@ class ControlCycle:
             self._alarms[key] = message  # the alarm stays one; its message follows the latest failure
         failing = [k for k in ("historian", "state") if k in self._alarms]
         fault = "; ".join(self._alarms[k] for k in failing)
-        if self.dispatch is not None and hasattr(self.dispatch, "set_historian_fault"):
+        if self.dispatch is not None:
             try:
                 self.dispatch.set_historian_fault(fault, "+".join(failing))
             except Exception:  # the operators' server must never stop the control cycle

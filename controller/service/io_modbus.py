@@ -53,7 +53,7 @@ from pymodbus.client import AsyncModbusTcpClient, AsyncModbusTlsClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
 from controller.service.tagio import LinkError
-from oilpipe.tagcodec import CodecError, Reading, TagCodec
+from oilline.tagcodec import CodecError, Reading, TagCodec
 
 __all__ = ["ModbusDriver", "TlsFileError", "client_ssl_context", "reset_on_close"]
 

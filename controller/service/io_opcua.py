@@ -23,8 +23,8 @@ from collections.abc import Mapping
 from asyncua import Client, ua
 
 from controller.service.tagio import LinkError
-from oilpipe.tagcodec import CodecError, Reading, TagCodec, validate_command
-from oilpipe.tags import Tag
+from oilline.tagcodec import CodecError, Reading, TagCodec, validate_command
+from oilline.tags import Tag
 
 __all__ = ["OpcuaDriver", "variant_type"]
 

@@ -10,11 +10,11 @@
    station states and the heartbeat counter from the plant's tags, restore
    the saved estimator/identifier state when it is recent, and start in the
    mode the plant and the saved state call for, without a bump;
-3. start the dispatch process (:mod:`controller.service.dispatch_supervisor`)
+3. start the dispatch process (:mod:`controller.service.dispatch.supervisor`)
    at once: the telemetry HTTP server and, when ``[dispatch] enabled``, the
    operators' OPC UA server, in an OS process of their own joined to this
    one by a bounded channel; after the take-over it gets the operator desk
-   (:mod:`controller.service.dispatch_desk`), which answers its commands;
+   (:mod:`controller.service.dispatch.desk`), which answers its commands;
 4. run the cycle (:mod:`controller.service.cycle`) on the monotonic
    deadline tick, or in lockstep with the plant's step handshake; the
    dispatch process is watched and restarted, the cycle never waits for it;
@@ -43,21 +43,22 @@ from typing import Any
 
 from controller.core import ControlCore
 from controller.modes import Mode
+from controller.script import OperatorScript
 from controller.service.config import ServiceConfig, load_service_config
-from controller.service.cycle import ControlCycle, DeadlineTicker, OperatorScript, PlantView
-from controller.service.dispatch_config import load_dispatch_config
-from controller.service.dispatch_desk import OperatorDesk
-from controller.service.dispatch_supervisor import DispatchSupervisor
+from controller.service.cycle import ControlCycle, DeadlineTicker, PlantView
+from controller.service.dispatch.config import load_dispatch_config
+from controller.service.dispatch.desk import OperatorDesk
+from controller.service.dispatch.supervisor import DispatchSupervisor
 from controller.service.handle import AuditRecord, ControllerHandle
 from controller.service.historian import Event, Historian, HistorianFileError
 from controller.service.persist import capture_state, load_state, restore_operating, save_state
 from controller.service.tagio import TagInterface
 from controller.service.telemetry import ServiceMetrics, configure_logging
 from controller.settings import load_controller_settings
-from oilpipe.config import ConfigError, load_plant_config
-from oilpipe.scenarios import load_scenario
-from oilpipe.tagcodec import TagCodec
-from oilpipe.tags import load_tag_table
+from oilline.config import ConfigError, load_plant_config
+from oilline.scenarios import load_scenario
+from oilline.tagcodec import TagCodec
+from oilline.tags import load_tag_table
 
 __all__ = ["ControllerService", "add_arguments", "run", "main"]
 
@@ -113,7 +114,7 @@ class ControllerService:
         self.cycle: ControlCycle | None = None
         # The operators' desk exists from the start, so the dispatch process builds its server while the
         # service waits for the plant; it takes commands only after the take-over (desk.ready).
-        from controller.service.dispatch_config import DispatchConfig
+        from controller.service.dispatch.config import DispatchConfig
 
         self.desk = OperatorDesk(self.core, self.handle, self.plant_config, self.dispatch_config or DispatchConfig(),
                                  lambda: self.cycle.model_time() if self.cycle is not None else 0.0, self._event)
@@ -372,7 +373,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _config_from_args(args: argparse.Namespace) -> ServiceConfig:
     path = args.config
     if path is None:
-        from oilpipe.config import default_config_dir
+        from oilline.config import default_config_dir
 
         candidate = default_config_dir() / "service.toml"
         path = candidate if candidate.exists() else None

@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, model_validator
 
 from controller.modes import Mode
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 if TYPE_CHECKING:
     from controller.core import ControlCore

@@ -30,8 +30,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
-from oilpipe.tagcodec import Reading
-from oilpipe.tags import TagTable
+from oilline.tagcodec import Reading
+from oilline.tags import TagTable
 
 __all__ = [
     "Quality",

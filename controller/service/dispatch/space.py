@@ -9,7 +9,7 @@ configuration survives a restart. Analog values are ``AnalogItemType``
 variables with ``EURange`` and ``EngineeringUnits`` (UNECE codes, OPC UA
 Part 8); every object on a path is created on the way. The alarms'
 condition objects below ``Pipeline/Alarms`` are made by
-:mod:`controller.service.dispatch_events`.
+:mod:`controller.service.dispatch.events`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 
 from asyncua import Server, ua
 
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 __all__ = [
     "Unit",
@@ -112,7 +112,7 @@ _INITIAL = {
 
 
 def pipeline_variables(plant: PlantConfig, ranges: dict[str, tuple[float, float]], cycle_s: float) -> list[VarSpec]:
-    """Every variable of ``Pipeline`` (the alarms are condition objects: ``dispatch_events``)."""
+    """Every variable of ``Pipeline`` (the alarms are condition objects: :mod:`.events`)."""
     lim = plant.limits
     D, B, S = ua.VariantType.Double, ua.VariantType.Boolean, ua.VariantType.String
     flow_range = ranges.get("flow_m3_s", (0.0, 2.0))

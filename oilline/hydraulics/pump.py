@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from oilpipe.config import G_M_S2, PumpCurve
+from oilline.config import G_M_S2, PumpCurve
 
 __all__ = ["pump_head_m", "station_pressure_rise_pa", "speed_for_pressure_rise"]
 

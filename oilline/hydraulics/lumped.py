@@ -7,7 +7,7 @@ region; the check valve is applied after each sub-step.
 
 from __future__ import annotations
 
-from oilpipe.hydraulics.line import Line, flow_derivative_m3_s2
+from oilline.hydraulics.line import Line, flow_derivative_m3_s2
 
 __all__ = ["step_flow"]
 

@@ -1,7 +1,7 @@
 """The dispatch OPC UA server: the controller service's face to the dispatch centre.
 
 ``DispatchServer(request, plant, config, static)`` runs in the dispatch
-process (``controller.service.dispatch_process``), never in the cycle's::
+process (``controller.service.dispatch.process``), never in the cycle's::
 
     server = DispatchServer(request, plant, config, static)  # request: async (command) -> answer
     await server.start()                 # returns the endpoint URL
@@ -13,18 +13,18 @@ process (``controller.service.dispatch_process``), never in the cycle's::
 operating controller, PID tuning: ``OperatorDesk.static``); a snapshot is
 ``OperatorDesk.snapshot`` (values, operator state, alarm states).
 
-``start`` builds the address space (``controller.service.dispatch_space``)
-and the alarm conditions (``controller.service.dispatch_events``), closes
-asyncua's open defaults (``controller.service.dispatch_access``), bounds
-what clients may cost (``controller.service.dispatch_limits``), creates
-the server certificate when missing (``controller.service.dispatch_security``),
+``start`` builds the address space (``controller.service.dispatch.space``)
+and the alarm conditions (``controller.service.dispatch.events``), closes
+asyncua's open defaults (``controller.service.dispatch.access``), bounds
+what clients may cost (``controller.service.dispatch.limits``), creates
+the server certificate when missing (``controller.service.dispatch.security``),
 fills in BuildInfo (the ``oilpipe`` package's name and version),
 ServerProfileArray and HistoryServerCapabilities, historizes the key
-variables (``controller.service.dispatch_history``) and listens.
+variables (``controller.service.dispatch.history``) and listens.
 ``publish`` writes each snapshot's values (asyncua value callbacks would not
 notify subscribers) and shows the alarms; it does not block on clients.
 Operator writes and method calls go to the cycle process as commands
-(``controller.service.dispatch_commands``). See ``docs/dispatch-opcua.md``.
+(``controller.service.dispatch.commands``). See ``docs/dispatch-opcua.md``.
 """
 
 from __future__ import annotations
@@ -43,34 +43,34 @@ from urllib.parse import urlparse
 from asyncua import ua
 
 from controller.modes import Mode
-from controller.service.dispatch_access import (
+from controller.service.dispatch.access import (
     DispatchInternalServer,
     DispatchUserManager,
     RolePermissions,
 )
-from controller.service.dispatch_alarms import alarm_definitions
-from controller.service.dispatch_commands import DispatchCommands
-from controller.service.dispatch_config import NAMESPACE_URI, DispatchConfig
-from controller.service.dispatch_events import AlarmConditions
-from controller.service.dispatch_history import PrunedHistorySQLite
-from controller.service.dispatch_limits import (
+from controller.service.dispatch.alarms import alarm_definitions
+from controller.service.dispatch.commands import DispatchCommands
+from controller.service.dispatch.config import NAMESPACE_URI, DispatchConfig
+from controller.service.dispatch.events import AlarmConditions
+from controller.service.dispatch.history import PrunedHistorySQLite
+from controller.service.dispatch.limits import (
     HashPool,
     LimitedServer,
     LoginGuard,
     NetLimits,
     NetStats,
 )
-from controller.service.dispatch_security import ClientTrust, ensure_server_certificate
-from controller.service.dispatch_space import (
+from controller.service.dispatch.security import ClientTrust, ensure_server_certificate
+from controller.service.dispatch.space import (
     Space,
     build_space,
     pipeline_methods,
     pipeline_variables,
 )
-from controller.service.dispatch_users import UserStore
+from controller.service.dispatch.users import UserStore
 from controller.service.handle import AuditRecord
 from controller.service.telemetry import package_version
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 __all__ = ["DispatchServer", "SharedValue", "SERVER_PROFILES", "HISTORY_MAX_VALUES", "build_info"]
 

@@ -1,6 +1,6 @@
 """The operators' desk in the cycle process: commands, the dispatch alarms, snapshots.
 
-The dispatch OPC UA server runs in its own process (``dispatch_process``);
+The dispatch OPC UA server runs in its own process (:mod:`.process`);
 what it shows and what it may change is decided here, next to the control
 core, by :class:`OperatorDesk`:
 
@@ -12,7 +12,7 @@ core, by :class:`OperatorDesk`:
   OPC UA client gets. The role and type checks of the request itself stay
   in the dispatch process.
 * :meth:`OperatorDesk.publish` evaluates the dispatch alarms
-  (:mod:`controller.service.dispatch_alarms`) on each cycle's result. The
+  (:mod:`controller.service.dispatch.alarms`) on each cycle's result. The
   alarm book lives here: a restarted dispatch process shows the same
   conditions, acknowledged or not, and every change of an alarm (active,
   cleared, escalated, acknowledged) is written to the service historian as
@@ -33,11 +33,11 @@ from typing import Any
 
 from controller.core import ControlCore, CycleResult
 from controller.modes import Mode
-from controller.service.dispatch_alarms import AlarmBook, AlarmEvaluator
-from controller.service.dispatch_config import DispatchConfig
+from controller.service.dispatch.alarms import AlarmBook, AlarmEvaluator
+from controller.service.dispatch.config import DispatchConfig
 from controller.service.handle import ControllerHandle, RequestRefused
 from controller.service.historian import Event
-from oilpipe.config import PlantConfig
+from oilline.config import PlantConfig
 
 __all__ = ["OperatorDesk", "result_doc", "MODE_COMMANDS"]
 

@@ -13,8 +13,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from oilpipe.hydraulics.line import BAR, Line, driving_pressure_pa, pressure_profile
-from oilpipe.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
+from oilline.hydraulics.line import BAR, Line, driving_pressure_pa, pressure_profile
+from oilline.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
 
 __all__ = [
     "SplitRule",

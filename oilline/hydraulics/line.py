@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from oilpipe.config import G_M_S2, LimitsConfig, NumericsConfig, PipelineConfig
-from oilpipe.hydraulics.friction import friction_gradient_pa_m
-from oilpipe.hydraulics.pump import station_pressure_rise_pa
+from oilline.config import G_M_S2, LimitsConfig, NumericsConfig, PipelineConfig
+from oilline.hydraulics.friction import friction_gradient_pa_m
+from oilline.hydraulics.pump import station_pressure_rise_pa
 
 __all__ = ["Line", "Profile", "driving_pressure_pa", "flow_derivative_m3_s2", "pressure_profile"]
 

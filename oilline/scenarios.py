@@ -31,7 +31,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from oilpipe.config import ConfigError, Frozen, default_config_dir, load_toml_model
+from oilline.config import ConfigError, Frozen, default_config_dir, load_toml_model
 
 __all__ = [
     "SetpointStep",

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 __all__ = [
     "ConfigError",
+    "one_line",
     "Frozen",
     "ElevationTerm",
     "PumpCurve",
@@ -40,6 +41,18 @@ G_M_S2 = 9.81
 
 class ConfigError(ValueError):
     """A configuration file could not be read or does not validate."""
+
+
+def one_line(text: str) -> str:
+    """A possibly multi-line message as one line ("a\\n  - b\\n  - c" -> "a: b; c"): how every command and
+    process reports a configuration error on stderr."""
+    lines = [ln.strip().removeprefix("- ").strip() for ln in str(text).splitlines() if ln.strip()]
+    if not lines:
+        return ""
+    head, rest = lines[0], lines[1:]
+    if not rest:
+        return head
+    return f"{head.rstrip(':')}: " + "; ".join(rest)
 
 
 class Frozen(BaseModel):
@@ -253,7 +266,7 @@ def default_config_dir() -> Path:
 
     ``OILPIPE_CONFIG_DIR`` wins; otherwise ``config/`` beside the packages (a
     source checkout, an editable install); otherwise the defaults the package
-    ships (``oilpipe/defaults/``, a copy of ``config/`` made when the wheel is
+    ships (``oilline/defaults/``, a copy of ``config/`` made when the wheel is
     built): an installed package works without the repository.
     """
     env = os.environ.get("OILPIPE_CONFIG_DIR")

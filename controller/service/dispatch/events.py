@@ -15,7 +15,7 @@ monitored items on ``Server`` (``i=2253``) and on ``Pipeline``.
 ConfirmedState and Confirm are not used (the alarms need no confirmation
 step; the optional components are not instantiated).
 
-The alarm state itself is the cycle process's (``dispatch_desk``); this
+The alarm state itself is the cycle process's (:mod:`.desk`); this
 module shows it: :meth:`AlarmConditions.apply` takes an alarm's state from
 a snapshot and, when its EventId is new, writes the condition's variables
 and fires one event with that EventId. ConditionRefresh(2) replays the
@@ -37,8 +37,8 @@ from asyncua.common import event_objects
 from asyncua.common.events import get_event_obj_from_type_node
 from asyncua.common.methods import uamethod
 
-from controller.service.dispatch_alarms import AlarmDef
-from controller.service.dispatch_space import Space
+from controller.service.dispatch.alarms import AlarmDef
+from controller.service.dispatch.space import Space
 
 __all__ = ["AlarmConditions", "ACKNOWLEDGE_TYPE_METHOD", "CONDITION_METHODS"]
 

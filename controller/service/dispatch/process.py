@@ -1,9 +1,9 @@
 """The dispatch process: the network surfaces of the controller service, apart from the cycle.
 
 ``oilpipe controller`` (the cycle process) starts this as
-``python -m controller.service.dispatch_process --channel-fd N`` with one
+``python -m controller.service.dispatch.process --channel-fd N`` with one
 end of the channel (:mod:`controller.service.channel`) and watches it
-(:mod:`controller.service.dispatch_supervisor`). It runs:
+(:mod:`controller.service.dispatch.supervisor`). It runs:
 
 * the telemetry HTTP server (``/metrics``, ``/healthz``, ``/readyz``), fed by
   the cycle process's snapshots;
@@ -39,7 +39,7 @@ from typing import Any
 from controller.service.channel import ChannelClosed, PeerEnd
 from controller.service.telemetry import HttpLimits, MetricsView, TelemetryServer, configure_logging
 
-log = logging.getLogger("controller.service.dispatch_process")
+log = logging.getLogger("controller.service.dispatch.process")
 
 ALIVE_S = 0.5
 """Heartbeat period of the dispatch process. [s]"""
@@ -104,7 +104,7 @@ class DispatchProcess:
 
     # ------------------------------------------------------------------ the cycle process
     async def request(self, doc: dict[str, Any]) -> dict[str, Any]:
-        from controller.service.dispatch_commands import COMMAND_TIMEOUT_S
+        from controller.service.dispatch.commands import COMMAND_TIMEOUT_S
 
         if time.monotonic() - self.last_snapshot_mono > self.boot.get("stale_after_s", 6.0):
             return {"code": "BadCommunicationError", "message": "the controller is not cycling", "local": True}
@@ -149,9 +149,9 @@ class DispatchProcess:
 
     async def _run_server(self, hello: dict[str, Any]) -> None:
         """Start the OPC UA server; retried with back-off while it cannot (a port taken, a bad file)."""
-        from controller.service.dispatch import DispatchServer
-        from controller.service.dispatch_config import load_dispatch_config
-        from oilpipe.config import load_plant_config
+        from controller.service.dispatch.config import load_dispatch_config
+        from controller.service.dispatch.server import DispatchServer
+        from oilline.config import load_plant_config
 
         delay = 0.5
         while not self.stop_requested.is_set():
@@ -259,7 +259,7 @@ class _ProcessTag(logging.Filter):
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m controller.service.dispatch_process",
+    parser = argparse.ArgumentParser(prog="python -m controller.service.dispatch.process",
                                      description="the dispatch process of oilpipe controller (started by it)")
     parser.add_argument("--channel-fd", type=int, required=True)
     parser.add_argument("--parent", type=int, required=True)

@@ -4,12 +4,12 @@
 with :func:`load_tag_table`. :func:`render_register_map` turns it into
 ``docs/register-map.md``::
 
-    python -m oilpipe.tags --write docs/register-map.md   # regenerate
-    python -m oilpipe.tags --check docs/register-map.md   # exit 1 when stale
+    python -m oilline.tags --write docs/register-map.md   # regenerate
+    python -m oilline.tags --check docs/register-map.md   # exit 1 when stale
 
 Addresses are Modbus protocol (PDU) addresses counted from 0. The models are
 frozen pydantic models with ``extra="forbid"``; a wrong file raises
-:class:`oilpipe.config.ConfigError` naming the field.
+:class:`oilline.config.ConfigError` naming the field.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from oilpipe.config import ConfigError, Frozen, default_config_dir, load_toml_model
-from oilpipe.signals import station_tag
+from oilline.config import ConfigError, Frozen, default_config_dir, load_toml_model
+from oilline.signals import station_tag
 
 __all__ = [
     "TableName",
@@ -270,7 +270,7 @@ def render_register_map(table: TagTable, source: str = "config/tags.toml") -> st
     out = [
         "# Register map of the station PLCs",
         "",
-        f"Generated from `{source}` by `python -m oilpipe.tags --write docs/register-map.md`;",
+        f"Generated from `{source}` by `python -m oilline.tags --write docs/register-map.md`;",
         "do not edit by hand (a test fails when this file is stale).",
         "",
         "## Conventions",
@@ -323,7 +323,7 @@ def render_register_map(table: TagTable, source: str = "config/tags.toml") -> st
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m oilpipe.tags", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m oilline.tags", description=__doc__.splitlines()[0])
     parser.add_argument("--tags", default=None, help="tag table (default config/tags.toml)")
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--write", metavar="FILE", help="write the register map to FILE")
@@ -341,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         path = Path(args.check)
         current = path.read_text(encoding="utf-8") if path.exists() else ""
         if current != text:
-            print(f"{path} is stale; regenerate with: python -m oilpipe.tags --write {path}", file=sys.stderr)
+            print(f"{path} is stale; regenerate with: python -m oilline.tags --write {path}", file=sys.stderr)
             return 1
         return 0
     sys.stdout.write(text)

@@ -2,10 +2,10 @@
 
 :class:`DispatchSupervisor` is the cycle's dispatch hook
 (``ControlCycle.dispatch``) and the keeper of the dispatch process
-(:mod:`controller.service.dispatch_process`):
+(:mod:`controller.service.dispatch.process`):
 
 * :meth:`start` spawns the process (``python -m
-  controller.service.dispatch_process``, its stdout to /dev/null, its
+  controller.service.dispatch.process``, its stdout to /dev/null, its
   stderr the service's) with one end of a fresh channel, sends it the
   ``boot`` document and waits (at most ``dispatch.start_timeout_s``) for its
   telemetry port, which goes into the service's ``ready`` record.
@@ -45,14 +45,14 @@ from typing import Any
 from controller.core import CycleResult
 from controller.service.channel import CycleEnd, socketpair
 from controller.service.config import ServiceConfig
-from controller.service.dispatch_desk import OperatorDesk
+from controller.service.dispatch.desk import OperatorDesk
 from controller.service.handle import AuditRecord
 from controller.service.historian import Event
 from controller.service.telemetry import ServiceMetrics, package_version
 
 __all__ = ["DispatchSupervisor", "FRAMES_PER_CYCLE", "AUDITS_PER_CYCLE"]
 
-log = logging.getLogger("controller.service.dispatch_supervisor")
+log = logging.getLogger("controller.service.dispatch.supervisor")
 
 FRAMES_PER_CYCLE = 64
 """Frames from the dispatch process handled per cycle at most (commands, audits, heartbeats)."""
@@ -129,7 +129,7 @@ class DispatchSupervisor:
 
     def _spawn(self) -> None:
         ours, theirs = socketpair()
-        args = [sys.executable, "-m", "controller.service.dispatch_process", "--channel-fd", str(theirs.fileno()),
+        args = [sys.executable, "-m", "controller.service.dispatch.process", "--channel-fd", str(theirs.fileno()),
                 "--parent", str(os.getpid())]
         try:
             self.popen = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,

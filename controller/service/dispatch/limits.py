@@ -26,7 +26,7 @@ time on junk), lets any number of sockets from one address sit idle for
   ``max_failed_logins_per_address`` within ``address_window_s`` the address
   may not try again for ``address_lockout_s`` (whatever the user name, so
   made-up names do not escape it). The per-user-name lockout is the user
-  store's (:class:`~controller.service.dispatch_users.UserStore`).
+  store's (:class:`~controller.service.dispatch.users.UserStore`).
 * :class:`HashPool` runs the password hash (scrypt, some 40 ms and 16 MiB)
   on ``hash_workers`` threads, never on the serving loop, with at most
   ``max_pending_logins`` waiting; one more sign-in is refused at once.

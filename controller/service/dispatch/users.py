@@ -11,9 +11,9 @@ There is no default user and no default password: a server whose file is
 missing or empty lets nobody in (anonymous viewers only when configured).
 Create users with::
 
-    python -m controller.service.dispatch_users add alice --role operator
-    python -m controller.service.dispatch_users list
-    python -m controller.service.dispatch_users remove alice
+    python -m controller.service.dispatch.users add alice --role operator
+    python -m controller.service.dispatch.users list
+    python -m controller.service.dispatch.users remove alice
 
 Roles, each including the one before: ``viewer`` (read, browse, history,
 subscriptions), ``operator`` (setpoint, mode, manual speeds, start, stop,
@@ -135,7 +135,7 @@ def write_users(path: Path, users: dict[str, UserRecord]) -> None:
     """Write the file atomically, readable by its owner only."""
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [
-        "# oilpipe dispatch users: written by `python -m controller.service.dispatch_users`.",
+        "# oilpipe dispatch users: written by `python -m controller.service.dispatch.users`.",
         "# Passwords are scrypt hashes; roles: viewer, operator, engineer.",
         "",
     ]
@@ -207,7 +207,7 @@ class UserStore:
         self._good.clear()
         if not self._users:
             log.warning("no dispatch users in %s: create one with "
-                        "`python -m controller.service.dispatch_users add NAME --role ROLE`", self.path)
+                        "`python -m controller.service.dispatch.users add NAME --role ROLE`", self.path)
 
     @property
     def users(self) -> dict[str, UserRecord]:
@@ -298,7 +298,7 @@ def _dummy_hash() -> str:
 
 # ---------------------------------------------------------------------------- the tool
 def _default_users_file() -> Path:
-    from controller.service.dispatch_config import load_dispatch_config
+    from controller.service.dispatch.config import load_dispatch_config
 
     return load_dispatch_config().security.users_file
 
@@ -351,7 +351,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m controller.service.dispatch_users",
+    parser = argparse.ArgumentParser(prog="python -m controller.service.dispatch.users",
                                      description="manage the users of the dispatch OPC UA server")
     add_arguments(parser)
     return run(parser.parse_args(argv))

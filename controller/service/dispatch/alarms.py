@@ -38,8 +38,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # the dispatch process does not import the numerics
     from controller.core import CycleResult
 from controller.modes import Mode
-from controller.service.dispatch_config import AlarmConfig
-from oilpipe.config import PlantConfig
+from controller.service.dispatch.config import AlarmConfig
+from oilline.config import PlantConfig
 
 __all__ = ["AlarmDef", "Verdict", "AlarmState", "AlarmEvaluator", "AlarmBook", "alarm_definitions"]
 

@@ -26,7 +26,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
-from oilpipe.tags import TableName, Tag, TagTable
+from oilline.tags import TableName, Tag, TagTable
 
 __all__ = [
     "CodecError",

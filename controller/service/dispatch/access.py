@@ -36,7 +36,7 @@ from asyncua.server.internal_server import InternalServer
 from asyncua.server.internal_session import InternalSession, SessionState
 from asyncua.server.user_managers import UserManager
 
-from controller.service.dispatch_limits import (
+from controller.service.dispatch.limits import (
     VERDICT,
     HashPool,
     LoginGuard,
@@ -44,7 +44,7 @@ from controller.service.dispatch_limits import (
     NetStats,
     PoolBusy,
 )
-from controller.service.dispatch_users import Role, UserStore, verify_password
+from controller.service.dispatch.users import Role, UserStore, verify_password
 
 __all__ = [
     "PERMISSIONS",

@@ -9,7 +9,7 @@ lower case (``nps1``).
 
 from __future__ import annotations
 
-from oilpipe.config import PipelineConfig
+from oilline.config import PipelineConfig
 
 __all__ = ["FLOW", "HEAD_FLOW", "TANK_PRESSURE", "station_tag", "route_tag", "measurement_names"]
 

@@ -1,6 +1,6 @@
 """Operator writes and method calls: the request's own checks here, the rest in the cycle process.
 
-This is the :class:`~controller.service.dispatch_access.Gate` of the
+This is the :class:`~controller.service.dispatch.access.Gate` of the
 dispatch sessions: the session gives it the signed-in user with every write
 and call on our nodes. Each request is checked in this order, and the first
 failure is the status code the client gets (nothing is changed then):
@@ -11,7 +11,7 @@ failure is the status code the client gets (nothing is changed then):
 3. the variant type, exactly the node's DataType (``BadTypeMismatch``)
 
 then the command goes over the channel to the cycle process
-(:class:`~controller.service.dispatch_desk.OperatorDesk`), which answers:
+(:class:`~controller.service.dispatch.desk.OperatorDesk`), which answers:
 
 4. the state: ManualSpeed only in Manual, a mode command only where the
    mode machine allows it and none while another waits for the next cycle
@@ -35,10 +35,10 @@ from typing import Any
 
 from asyncua import Server, ua
 
-from controller.service.dispatch_access import DispatchUser, may
-from controller.service.dispatch_config import CommandConfig
-from controller.service.dispatch_events import CONDITION_METHODS, AlarmConditions
-from controller.service.dispatch_space import Space
+from controller.service.dispatch.access import DispatchUser, may
+from controller.service.dispatch.config import CommandConfig
+from controller.service.dispatch.events import CONDITION_METHODS, AlarmConditions
+from controller.service.dispatch.space import Space
 from controller.service.handle import AuditRecord
 
 __all__ = ["DispatchCommands", "MODE_COMMANDS", "COMMAND_TIMEOUT_S"]

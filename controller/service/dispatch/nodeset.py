@@ -14,7 +14,7 @@ file is valid against the published UANodeSet schema (checked in
 
 This module offers ``add_arguments(parser)`` and ``run(args) -> int`` for
 the command line (``oilpipe.cli`` wires ``oilpipe dispatch nodeset``), and
-``python -m controller.service.dispatch_nodeset`` runs it too.
+``python -m controller.service.dispatch.nodeset`` runs it too.
 """
 
 from __future__ import annotations
@@ -50,13 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _static(service_config: Any) -> tuple[Any, dict[str, Any]]:
     """The plant config and the desk's static part, as the service would build them."""
     from controller.core import ControlCore
-    from controller.service.dispatch_config import DispatchConfig
-    from controller.service.dispatch_desk import OperatorDesk
+    from controller.service.dispatch.config import DispatchConfig
+    from controller.service.dispatch.desk import OperatorDesk
     from controller.service.handle import ControllerHandle
     from controller.settings import load_controller_settings
-    from oilpipe.config import load_plant_config
-    from oilpipe.tagcodec import TagCodec
-    from oilpipe.tags import load_tag_table
+    from oilline.config import load_plant_config
+    from oilline.tagcodec import TagCodec
+    from oilline.tags import load_tag_table
 
     ctl = service_config.control
     plant = load_plant_config(ctl.plant_config)
@@ -76,8 +76,8 @@ async def export_nodeset(out: Path, dispatch_config: Any, plant: Any, static: di
     from asyncua.common.ua_utils import get_nodes_of_namespace
     from asyncua.common.xmlexporter import XmlExporter
 
-    from controller.service.dispatch import DispatchServer, build_info
-    from controller.service.dispatch_config import NAMESPACE_URI
+    from controller.service.dispatch.config import NAMESPACE_URI
+    from controller.service.dispatch.server import DispatchServer, build_info
 
     async def nobody(doc: dict[str, Any]) -> dict[str, Any]:
         return {"code": "BadInvalidState"}
@@ -106,7 +106,7 @@ async def export_nodeset(out: Path, dispatch_config: Any, plant: Any, static: di
 
 def _add_model(path: Path, info: dict[str, Any]) -> None:
     """The ``Models`` element: the model URI, the package's version, the export date, the UA model it needs."""
-    from controller.service.dispatch_config import NAMESPACE_URI
+    from controller.service.dispatch.config import NAMESPACE_URI
 
     Et.register_namespace("", NODESET_NS)
     for prefix, uri in (("uax", "http://opcfoundation.org/UA/2008/02/Types.xsd"),
@@ -136,11 +136,11 @@ def _add_model(path: Path, info: dict[str, Any]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from controller.service.config import load_service_config
-    from controller.service.dispatch_config import load_dispatch_config
-    from oilpipe.config import ConfigError, default_config_dir
+    from controller.service.dispatch.config import load_dispatch_config
+    from oilline.config import ConfigError, default_config_dir
 
     logging.getLogger("asyncua").setLevel(logging.ERROR)
-    logging.getLogger("controller.service.dispatch_users").setLevel(logging.ERROR)  # no users file needed
+    logging.getLogger("controller.service.dispatch.users").setLevel(logging.ERROR)  # no users file needed
     try:
         svc_path = args.service_config
         if svc_path is None and (default_config_dir() / "service.toml").exists():

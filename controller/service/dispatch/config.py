@@ -14,7 +14,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from oilpipe.config import Frozen, default_config_dir, load_toml_model
+from oilline.config import Frozen, default_config_dir, load_toml_model
 
 __all__ = [
     "SecurityConfig",
