@@ -79,14 +79,15 @@ class OperatorScript:
         return actions
 
     def _one(self, core: ControlCore, ev: OperatorEvent, t_core: float) -> ScriptAction:
-        command = ev.mode if isinstance(ev, ModeEvent) else ev.command if isinstance(ev, CommandEvent) else ""
-        what, mode = command, str(core.modes.mode)
+        mode = str(core.modes.mode)
+        command: str = ev.mode if isinstance(ev, ModeEvent) else ev.command if isinstance(ev, CommandEvent) else ""
+        what = command
         try:
             if command:
                 core.command(command, t_core, user="scenario")
             elif isinstance(ev, LineupEvent):
                 what = core.apply_lineup(t_core, user="scenario", lineup=ev.stations or None)
-            else:
+            elif isinstance(ev, ManualSpeedEvent):
                 what = f"manual_speed {ev.station} = {ev.speed}"
                 core.set_manual_speed(self.stations.index(ev.station.lower()), ev.speed)
         except (PermissionError, ValueError) as exc:

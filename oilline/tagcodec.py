@@ -205,7 +205,7 @@ class TagCodec:
         self._by_address: dict[str, dict[int, Tag]] = {}
         for name in ("coil", "discrete_input", "input_register", "holding_register"):
             index: dict[int, Tag] = {}
-            for t in table.in_table(name):  # type: ignore[arg-type]
+            for t in table.in_table(name):
                 for a in range(t.address, t.end):
                     index[a] = t
             self._by_address[name] = index
@@ -239,7 +239,7 @@ class TagCodec:
         out: dict[str, Reading] = {}
         for t in tags:
             value = decode_value(t, registers[t.address - start : t.end - start])
-            if t.kind == "measurement":
+            if t.kind == "measurement" and t.quality_bit is not None:  # a measurement always has one (the table's rule)
                 good = bool(qual_bits >> t.quality_bit & 1) if have_quality else math.isfinite(value)
                 out[t.name] = Reading(value, good, _measurement_status(float(value), good))
             else:
@@ -282,7 +282,7 @@ class TagCodec:
             t = self.tag(name)
             if t.table != "holding_register":
                 raise CodecError(f"{name} is not a holding register", "not_writable")
-            items.append((t, encode_value(t, validate_command(t, v))))  # type: ignore[arg-type]
+            items.append((t, encode_value(t, validate_command(t, v))))
         return self._groups("holding_register", items)
 
     def encode_coils(self, values: Mapping[str, object]) -> list[tuple[int, list[bool]]]:

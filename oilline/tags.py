@@ -299,10 +299,10 @@ def render_register_map(table: TagTable, source: str = "config/tags.toml") -> st
         "",
     ]
     for name in ("input_register", "holding_register", "discrete_input", "coil"):
-        tags = table.in_table(name)  # type: ignore[arg-type]
+        tags = table.in_table(name)
         if not tags:
             continue
-        start, count = table.block(name)  # type: ignore[arg-type]
+        start, count = table.block(name)
         out += [
             f"## {_TABLE_TITLE[name]}",
             "",

@@ -38,6 +38,7 @@ from oilline.config import PlantConfig
 from oilline.hydraulics.friction import friction_gradient_array_pa_m
 from oilline.hydraulics.line import BAR, Line, Profile, flow_derivative_m3_s2
 from plant_sim.moc import (
+    Junction,
     JunctionResult,
     MocConfig,
     MocGrid,
@@ -254,7 +255,7 @@ class MocPlant:
         tank = p.tank_pressure_bar * BAR
         keep = self.shut_in_bar * BAR
         self._valve = TerminalValve(tank, keep, (keep - tank) / TERMINAL_STROKE_S)
-        self._junctions = [*self._stations, self._valve]
+        self._junctions: list[Junction] = [*self._stations, self._valve]
 
         q0 = float(flow_m3_s)
         if speeds is None and terminal == "auto":

@@ -60,7 +60,7 @@ import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, cast
 
 from pymodbus.constants import ExcCodes
 from pymodbus.pdu import ModbusPDU
@@ -69,6 +69,7 @@ from pymodbus.server.requesthandler import ServerRequestHandler
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from oilline.tagcodec import CodecError, TagCodec, encode_value
+from oilline.tags import TableName
 from plant_sim.guard import Peer, WriteGuard
 
 __all__ = [
@@ -434,6 +435,7 @@ class _PlcTlsServer(ModbusTlsServer):
             self._plc.tls_refused(conn.peer, refusal, identity)
             return
         handler = self.handle_new_connection()  # registered with the listener, closed with it
+        assert isinstance(handler, _PeerRequestHandler)  # what this server's handle_new_connection makes
         handler.tls_identity = identity
         tls.set_protocol(handler)
         handler.connection_made(tls)
@@ -540,7 +542,7 @@ class ModbusPlcServer:
             self._server = _PlcTcpServer(self._device(), address=(self.host, self.port),
                                          trace_pdu=self._trace_pdu, plc=self)
         await self._server.serve_forever(background=True)
-        sock = self._server.transport.sockets[0]  # type: ignore[union-attr]
+        sock = self._server.transport.sockets[0]  # type: ignore[attr-defined]  # an asyncio.Server's
         self.host, self.port = sock.getsockname()[:2]
         await self.publish_commands(dict(self.command_image))
         if self.tls is not None:
@@ -664,7 +666,7 @@ class ModbusPlcServer:
         if set_values is None:
             return None  # reads are open to anyone
         peer = REQUEST_PEER.get()
-        table = "coil" if _FC_TABLE.get(func_code) == "c" else "holding_register"
+        table: TableName = "coil" if _FC_TABLE.get(func_code) == "c" else "holding_register"
         where = {"fc": func_code, "table": table, "address": address, "count": len(set_values)}
         if not self.guard.writer_allowed(peer):
             return self._refuse(peer, "writer_not_allowed", "address not among the allowed writers "
@@ -692,9 +694,9 @@ class ModbusPlcServer:
                 continue
             off = t.address - address
             if t.table == "coil":
-                set_values[off] = bool(current)  # type: ignore[index]
+                cast(list[bool], set_values)[off] = bool(current)
             else:
-                set_values[off : off + t.width] = encode_value(t, current)  # type: ignore[arg-type, index]
+                cast(list[int], set_values)[off : off + t.width] = encode_value(t, cast(float, current))
         return None
 
     def _refuse(self, peer: Peer | None, reason, message: str, code: ExcCodes, where: dict) -> ExcCodes:

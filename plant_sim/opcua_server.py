@@ -45,7 +45,7 @@ import logging
 import math
 from collections.abc import Mapping
 
-from asyncua import Server, ua
+from asyncua import Node, Server, ua
 from asyncua.server.address_space import AttributeService
 from asyncua.server.internal_session import InternalSession
 from asyncua.server.user_managers import User, UserRole
@@ -84,7 +84,7 @@ def _python_value(tag: Tag, value: object) -> object:
     if vt == ua.VariantType.Boolean:
         return bool(value)
     if vt in (ua.VariantType.Float, ua.VariantType.Double):
-        return float(value)  # type: ignore[arg-type]
+        return float(value)
     return int(value)  # type: ignore[call-overload]
 
 
@@ -202,7 +202,7 @@ class OpcuaPlcServer:
         server.set_server_name("oilpipe plant simulator (station PLCs)")
         server.set_security_policy([ua.SecurityPolicyType.NoSecurity])
         idx = await server.register_namespace(self.codec.table.opcua.namespace_uri)
-        folders: dict[str, object] = {}
+        folders: dict[str, Node] = {}
         objects = server.nodes.objects
         for tag in self.codec.table.tags:
             *path, leaf = tag.opcua.split(".")
@@ -211,10 +211,10 @@ class OpcuaPlcServer:
                 key = ".".join(path[: depth + 1])
                 if key not in folders:
                     folders[key] = await parent.add_folder(ua.NodeId(key, idx), ua.QualifiedName(path[depth], idx))
-                parent = folders[key]  # type: ignore[assignment]
+                parent = folders[key]
             nodeid = ua.NodeId(tag.opcua, idx)
             initial = self.command_image.get(tag.name, False if tag.type == "bool" else 0)
-            var = await parent.add_variable(  # type: ignore[attr-defined]
+            var = await parent.add_variable(
                 nodeid, ua.QualifiedName(leaf, idx), _python_value(tag, initial), variant_type(tag)
             )
             await var.write_attribute(
@@ -243,8 +243,8 @@ class OpcuaPlcServer:
         port = server.bserver.port if server.bserver is not None else None
         if port is not None and self.endpoint.rsplit(":", 1)[-1].split("/", 1)[0] == "0":
             head, tail = self.endpoint.split("://", 1)
-            hostport, _, path = tail.partition("/")
-            self.endpoint = f"{head}://{hostport.rsplit(':', 1)[0]}:{port}/{path}"
+            hostport, _, rest = tail.partition("/")
+            self.endpoint = f"{head}://{hostport.rsplit(':', 1)[0]}:{port}/{rest}"
         self._server = server
         log.info("OPC UA server on %s (namespace %s, index %d)", self.endpoint, self.codec.table.opcua.namespace_uri, idx)
         return self.endpoint

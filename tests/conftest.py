@@ -132,6 +132,7 @@ TESTS: dict[str, tuple[str, ...]] = {
     "test_service_files::test_moving_aside_never_overwrites_an_earlier_bad_file": (UNIT,),
     # --- slow (the rule above): one case 1 s or more, the cases together 3 s or more, or a shared fixture
     "test_campaign::test_a_reduced_campaign_through_the_command_meets_every_criterion": (SLOW,),  # 68 s
+    "test_architecture::test_the_typed_packages_type_check_and_a_type_error_fails_them": (SLOW,),  # 2 mypy runs, 25 s
     "test_dispatch_limits::test_failed_logins_per_address_and_per_name_hashing_off_the_loop": (SLOW,),  # 4.5 s
     "test_dispatch_limits::test_junk_idle_sockets_and_connections_per_address": (SLOW,),  # 5.4 s
     "test_dispatch_limits::test_message_size_and_chunk_count": (SLOW,),  # 4.1 s

@@ -14,6 +14,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("oilline", "oilpipe", "controller", "plant_sim")
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
+TYPED = ("oilline", "plant_sim")
+"""The packages mypy checks (pyproject.toml, ``[tool.mypy]``); docs/architecture.md says which are not yet."""
 
 
 def _contracts() -> dict[str, dict]:
@@ -82,3 +84,25 @@ def test_every_module_is_placed_by_the_contracts():
     assert cycle_side.isdisjoint(server_side)
     assert cycle_side | server_side | {"controller.service.dispatch.config"} == _modules("controller/service/dispatch")
     assert set(c["cycle-dispatch-hook"]["forbidden_modules"]) == {"controller.service.dispatch", "asyncua"}
+
+
+def _mypy(cwd: Path, cache: Path) -> subprocess.CompletedProcess:
+    # No PYTHONPATH: mypy reads the packages from the tree it runs in, and follows their imports there.
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    return subprocess.run([sys.executable, "-m", "mypy", "--cache-dir", str(cache), *TYPED], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_the_typed_packages_type_check_and_a_type_error_fails_them(tmp_path):
+    out = _mypy(ROOT, tmp_path / "cache")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "no issues found in" in out.stdout
+    broken = tmp_path / "tree"
+    for pkg in TYPED:
+        shutil.copytree(ROOT / pkg, broken / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", broken / "pyproject.toml")
+    with open(broken / "oilline" / "signals.py", "a") as fh:
+        fh.write("\n\ndef _speed_of(name: str) -> float:\n    return name\n")
+    out = _mypy(broken, tmp_path / "cache-broken")
+    assert out.returncode != 0
+    assert 'oilline/signals.py' in out.stdout and "Incompatible return value type" in out.stdout, out.stdout

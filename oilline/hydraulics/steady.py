@@ -101,8 +101,8 @@ class SteadyPoint:
     speeds: tuple[float, float]
     rises_bar: tuple[float, float]
     nps1_rise_band_bar: tuple[float, float]
-    suction_bar: tuple[float, float]
-    discharge_bar: tuple[float, float]
+    suction_bar: tuple[float, ...]
+    discharge_bar: tuple[float, ...]
     min_line_bar: float
     feasible: bool
     binding: str
