@@ -75,7 +75,8 @@ class SplitSettings(Frozen):
 
 class ModeSettings(Frozen):
     auto_return_healthy_cycles: int | None = Field(
-        30, ge=1, le=100000, description="back to Auto after this many healthy cycles; None: operator only"
+        30, ge=1, le=100000, description="back to Auto after this many healthy cycles (measurements healthy and the "
+        "MPC's estimator without a fault); None: operator only"
     )
     bad_flow_cycles_to_fallback: int = Field(1, ge=1, le=1000)
     bad_pressure_cycles_to_fallback: int = Field(3, ge=1, le=1000)
