@@ -106,3 +106,20 @@ def test_the_typed_packages_type_check_and_a_type_error_fails_them(tmp_path):
     out = _mypy(broken, tmp_path / "cache-broken")
     assert out.returncode != 0
     assert 'oilline/signals.py' in out.stdout and "Incompatible return value type" in out.stdout, out.stdout
+
+
+def test_both_mpc_designs_stand_on_one_base_and_copy_none_of_it():
+    """The machinery the lumped and the wave design share lives once, in MpcBase: neither design carries a
+    copy of it (they had drifted: one range cache capped, the other growing without bound)."""
+    from controller.mpc.adaptive import AdaptiveMpc
+    from controller.mpc.base import MpcBase
+    from controller.mpc.wave_mpc import WaveMpc
+
+    shared = {"step", "track", "_estimator_fault", "_feasible_range", "_operating_point", "_measured_speeds",
+              "_measured_pressures", "_reference_speeds", "_steady_target", "_plausible_viscosity"}
+    assert shared <= set(vars(MpcBase))
+    for design in (AdaptiveMpc, WaveMpc):
+        assert issubclass(design, MpcBase)
+        assert shared.isdisjoint(vars(design)), (design.__name__, shared & set(vars(design)))
+        hooks = {"_observe", "_plan", "_reinitialise", "_diagnostics", "_flow_estimate"}
+        assert hooks <= set(vars(design)), (design.__name__, hooks - set(vars(design)))

@@ -33,32 +33,26 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.base import ControlOutput, ProcessValues
+from controller.base import ProcessValues
+from controller.mpc.base import MpcBase
 from controller.mpc.design_model import (
     DesignModel,
-    PressureMap,
     linearise_exact,
     linearise_study,
     viscosity_from_balance,
 )
 from controller.mpc.kalman import (
-    InnovationMonitor,
     KalmanFilter,
     NoiseEstimator,
     offset_free_detectable,
 )
-from controller.mpc.ladder import FallbackLadder
 from controller.mpc.mpc import MpcSolution, TwoStationMpc
 from controller.mpc.qp import RiseLinearisation
 from controller.mpc.rls import RecursiveLeastSquares
 from controller.mpc.settings import AdaptiveMpcSettings
-from controller.mpc.step import command_step, target_step
 from controller.mpc.target import SteadyTarget
 from controller.mpc.viscosity_seed import ViscositySeed
-from controller.safety import SpeedLimits
 from oilline.config import PlantConfig
-from oilline.hydraulics.line import Line
-from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
 
 __all__ = ["AdaptiveMpc"]
 
@@ -77,7 +71,7 @@ class _Observation:
     relinearised: str
 
 
-class AdaptiveMpc:
+class AdaptiveMpc(MpcBase):
     """Adaptive MPC for the two-station line, implementing ``OperatingController``.
 
     Parameters
@@ -90,34 +84,16 @@ class AdaptiveMpc:
         Control cycle. [s]
     """
 
-    name = "mpc"
-
     def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
         if settings.wave.enabled:
             # The settings ask for the wave design (controller.mpc.wave_mpc.WaveMpc), which the registry
             # builds; this lumped design would silently ignore them.
             raise ValueError("adaptive.wave.enabled selects the wave design: build it with "
                              "controller.registry.make_operating_controller (or WaveMpc)")
-        if len(plant_config.pipeline.stations) != 2:
-            raise ValueError("AdaptiveMpc is designed for a line with two stations")
-        self.config = plant_config
-        self.settings = settings
-        self.cycle_s = float(cycle_s)
-        self.line = Line.from_config(plant_config)
-        self.limits = SpeedLimits(plant_config, cycle_s)
-        ms = settings.mpc
-        self.pmap = PressureMap(self.line, ms.pressure_margin_bar, ms.suction_margin_bar)
-        self._nu_nominal = plant_config.pipeline.viscosity_m2_s
-        self._speed_min = np.array(self.limits.speed_min)
-        self._speed_max = np.array(self.limits.speed_max)
-        step_bar = plant_config.limits.pressure_rate_max_bar_s * cycle_s * ms.pressure_rate_share
-        self.mpc = TwoStationMpc(self.pmap, ms, self._speed_min, self._speed_max, self.limits.rate_per_cycle,
-                                 step_bar, settings.ladder.solution_tolerance)
-        lad = settings.ladder
-        self.ladder = FallbackLadder(lad.hold_cycles, lad.estimator_fault_hold_cycles, self._speed_min,
-                                     self._speed_max, self.limits.rate_per_cycle)
+        super().__init__(plant_config, settings, cycle_s)
+        self.mpc = TwoStationMpc(self.pmap, settings.mpc, self._speed_min, self._speed_max,
+                                 self.limits.rate_per_cycle, self._step_bar, settings.ladder.solution_tolerance)
         ks = settings.kalman
-        self.monitor = InnovationMonitor(ks.nis_window, ks.nis_window_probability)
         self.noise = NoiseEstimator([ks.measurement_noise], ks.noise_window_cycles, ks.noise_warmup_cycles,
                                     ks.noise_dead_band, ks.noise_sigma_ratio_min, ks.noise_sigma_ratio_max)
         self._since_jump = 10**9
@@ -126,59 +102,44 @@ class AdaptiveMpc:
         self.kf: KalmanFilter | None = None
         self.model: DesignModel | None = None
         self.rls: RecursiveLeastSquares | None = None
-        self.last_diagnostics: dict[str, float | str | bool] = {}
         self.last_solution: MpcSolution | None = None
-        self.last_target: SteadyTarget | None = None
-        self._t_last: float | None = None
-        self._speeds_last: tuple[float, ...] | None = None
         self._posterior_last: np.ndarray | None = None
         self._posterior_var_last = 0.0
-        self._cusum_hi = 0.0
-        self._cusum_lo = 0.0
-        self._jumps = 0
         self._settled = 0
         self._frame_setpoint: float | None = None
-        self._nu_hat = self._nu_nominal
         self._nu_lin = self._nu_nominal
         self._t_phys = math.nan
         self._d_report_offset = 0.0
-        self._bias: dict[str, float] = {}
-        self._ref_cache: tuple[float, float, tuple[float, ...]] | None = None
-        self._range_cache: dict[float, tuple[float, float] | None] = {}
-        self._unreachable = False
-        self._unreachable_count = 0
-        self._fault_cycles = 0
         self._cycles_since_relin = 0
         self._detectable = True
-        self._commanding = False
         self._restored: dict | None = None
         self._seed: ViscositySeed | None = None
         self._nu_known = False
         """Whether the viscosity estimate is the oil's (seeded from the balance, restored, or given up on)."""
 
-    # ------------------------------------------------------------------ protocol
-    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
-        """One cycle in command: observe, target, QP, ladder, clamp."""
+    # ------------------------------------------------------------------ the base's hooks
+    def _plan(self, obs: _Observation, setpoint: float, applied) -> tuple[MpcSolution, SteadyTarget]:
+        lin = RiseLinearisation.at(self.line, obs.speeds, self._flow_estimate())
+        target = self._target(setpoint, lin)
+        m = self.model
+        sol = self.mpc.solve(m, float(self.kf.x[0]), float(self.kf.x[1]), self._flow_estimate(), obs.speeds,
+                             applied, target.flow_m3_s - m.flow_m3_s, target.speeds, lin, self._bias)
+        return sol, target
 
-        def solve(obs: _Observation):
-            lin = RiseLinearisation.at(self.line, obs.speeds, self._flow_estimate())
-            target = self._target(setpoint_m3_s, lin)
-            m = self.model
-            sol = self.mpc.solve(m, float(self.kf.x[0]), float(self.kf.x[1]), self._flow_estimate(), obs.speeds,
-                                 applied, target.flow_m3_s - m.flow_m3_s, target.speeds, lin, self._bias)
-            return sol, target
+    def _reinitialise(self) -> bool:
+        """A lasting break: start the filter again from the meter (the prediction is the best prior left).
 
-        return command_step(self, pv, setpoint_m3_s, applied,
-                            lambda: self._observe(pv, setpoint_m3_s, applied, operating=True), solve)
-
-    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
-        """Follow the plant while another mode commands: estimates stay warm, the ladder starts afresh."""
-        self._commanding = False
-        self.ladder.reset()
-        self.last_solution = None
-        obs = self._observe(pv, setpoint_m3_s, applied, operating=False)
-        self._estimator_fault()
-        self.last_diagnostics = self._diagnostics(obs, None, None, 0)
+        (The NIS window judges against the learned meter noise, the datasheet's until it is learned, two
+        minutes at the operating point: a noisier meter may then cost one fallback, after which the test
+        knows it.)"""
+        if self.model is None:
+            return False
+        q = self._flow_estimate()
+        self._new_filter(self.model, q - self.model.flow_m3_s)
+        self._nu_hat = self._nu_lin
+        if self.rls is not None:
+            self.rls.roll_back()
+        return True
 
     @property
     def settling(self) -> bool:
@@ -199,7 +160,6 @@ class AdaptiveMpc:
         self._fault_cycles = 0
         self._init_flow = flow_m3_s if flow_m3_s is not None and math.isfinite(flow_m3_s) else None
 
-    # ------------------------------------------------------------------ observe
     # ------------------------------------------------------------------ warm restart
     STATE_VERSION = 1
 
@@ -256,38 +216,11 @@ class AdaptiveMpc:
     def _flow_estimate(self) -> float:
         return float(self.model.flow_m3_s + self.kf.x[0])
 
-    def _measured_speeds(self, pv: ProcessValues, applied) -> tuple[float, ...]:
-        out = []
-        for k, st in enumerate(self.config.pipeline.stations):
-            tag = f"{st.name.lower()}_speed"
-            v = pv.speeds[k]
-            out.append(float(applied[k]) if tag in pv.bad or not math.isfinite(v) else float(v))
-        return tuple(out)
-
     def _linearise(self, flow: float, speeds, nu: float, steady: bool) -> DesignModel:
         ms = self.settings.mpc
         if ms.design_model == "study" and steady:
             return linearise_study(self.line, flow, speeds, nu, self.cycle_s, ms.input_hold)
         return linearise_exact(self.line, flow, speeds, nu, self.cycle_s, ms.input_hold, steady=steady)
-
-    def _feasible_range(self, nu: float) -> tuple[float, float] | None:
-        # 1 % steps of viscosity share one range: the search is ~20 ms, the range moves slowly with nu.
-        key = round(math.log(nu) / math.log(1.01))
-        if key not in self._range_cache:
-            try:
-                self._range_cache[key] = feasible_flow_range(self.line, nu, self.settings.mpc.suction_margin_bar)
-            except ValueError:
-                self._range_cache[key] = None
-            if len(self._range_cache) > 32:
-                self._range_cache.pop(next(iter(self._range_cache)))
-        return self._range_cache[key]
-
-    def _operating_point(self, setpoint: float, nu: float) -> tuple[float, tuple[float, ...]]:
-        """Linearisation point for a setpoint: the steady centre split, at the nearest feasible flow."""
-        rng = self._feasible_range(nu)
-        q = setpoint if rng is None else min(max(setpoint, rng[0]), rng[1])
-        sp = steady_point_for_flow(self.line, q, nu, "centre", self.settings.mpc.suction_margin_bar)
-        return q, sp.speeds
 
     def _new_filter(self, model: DesignModel, dq: float) -> None:
         ks = self.settings.kalman
@@ -495,11 +428,6 @@ class AdaptiveMpc:
         self._t_last, self._speeds_last = pv.t_s, speeds
         return _Observation(speeds, kf_updated, nis, outlier, rls_reason, relin)
 
-    def _plausible_viscosity(self) -> tuple[float, float]:
-        """The viscosities a credible estimate lies within: nominal / f .. nominal * f. [m^2/s]"""
-        f = self.settings.kalman.viscosity_plausible_factor
-        return self._nu_nominal / f, self._nu_nominal * f
-
     def _new_seed(self) -> ViscositySeed:
         ms = self.settings.mpc
         return ViscositySeed(self.line, ms.viscosity_seed_samples, ms.viscosity_seed_max_samples,
@@ -585,14 +513,7 @@ class AdaptiveMpc:
         lim = self.settings.mpc.pressure_bias_max_bar
         lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
         r1, r2 = float(lin.rise_bar[0]), float(lin.rise_bar[1])
-        st = self.config.pipeline.stations
-        measured = {
-            f"{st[0].name.lower()}_discharge_pressure_bar": pv.discharge_bar[0],
-            f"{st[1].name.lower()}_suction_pressure_bar": pv.suction_bar[1],
-            f"{st[1].name.lower()}_discharge_pressure_bar": pv.discharge_bar[1],
-        }
-        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
-            measured[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        measured = self._measured_pressures(pv)
         for row in (*self.pmap.station_rows, *self.pmap.node_rows):
             if row.tag is None or row.tag not in measured or row.tag in pv.bad:
                 continue
@@ -603,36 +524,9 @@ class AdaptiveMpc:
             b = self._bias.get(row.name, 0.0)
             self._bias[row.name] = min(max(b + gain * (err - b), -lim), lim)
 
-    def _estimator_fault(self) -> bool:
-        """Windowed NIS test, and a viscosity estimate outside the plausible range; re-initialise if it lasts."""
-        lo, hi = self._plausible_viscosity()
-        implausible = not (lo <= self._nu_hat <= hi)
-        # The NIS window judges against the learned meter noise (the datasheet's until it is learned, two
-        # minutes at the operating point: a noisier meter may then cost one fallback, after which the
-        # test knows it).
-        fault = self.monitor.fault or implausible
-        self._fault_cycles = self._fault_cycles + 1 if fault else 0
-        if self._fault_cycles >= self.settings.kalman.fault_reinit_cycles and self.model is not None:
-            # A lasting break: start the filter again from the meter (the prediction is the best prior left).
-            q = self._flow_estimate()
-            self._new_filter(self.model, q - self.model.flow_m3_s)
-            self._nu_hat = self._nu_lin
-            self._fault_cycles = 0
-            if self.rls is not None:
-                self.rls.roll_back()
-        return fault
-
     # ------------------------------------------------------------------ target
-    def _reference_speeds(self, flow: float) -> tuple[float, ...]:
-        """Centre split of the feasible band at the estimated viscosity (recomputed when it moves by 1 %)."""
-        c = self._ref_cache
-        if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > 0.01:
-            sp = steady_point_for_flow(self.line, flow, self._nu_hat, "centre", self.settings.mpc.suction_margin_bar)
-            self._ref_cache = (flow, self._nu_hat, sp.speeds)
-        return self._ref_cache[2]
-
     def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
-        return target_step(self, self.model, float(self.kf.x[1]), setpoint, lin)
+        return self._steady_target(self.model, float(self.kf.x[1]), setpoint, lin)
 
     # ------------------------------------------------------------------ report
     def _diagnostics(self, obs: _Observation, sol: MpcSolution | None, target: SteadyTarget | None,

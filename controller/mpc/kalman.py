@@ -20,6 +20,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy import sparse
+
+from controller.mpc.design_model import BAR
+from controller.mpc.wave_model import WaveModel
 
 __all__ = [
     "KalmanUpdate",
@@ -341,3 +345,108 @@ def offset_free_detectable(A: ArrayLike, C: ArrayLike, n_disturbance: int, tol: 
         return False
     obs = np.vstack([C @ np.linalg.matrix_power(A, k) for k in range(n)])
     return bool(np.linalg.matrix_rank(obs, tol=tol * max(1.0, np.abs(obs).max())) == n)
+
+
+class WaveKalman:
+    """Kalman filter on the wave model's state (plus measurement biases), sparse time update.
+
+    z = [x (wave model: node pressures, node flows, g_d), b (one bias per pressure channel)],
+    z(k+1) = F z + G_old dn_old + G_new dn_new + w, y = C z + v. Internally the
+    node pressures are carried in bar (the covariance then spans a few decades,
+    not twenty); ``x`` is in the model's units. The measurement update takes
+    any subset of the outputs (a channel the validation flagged is left out)
+    and keeps the covariance in Joseph form.
+    """
+
+    def __init__(self, model: WaveModel, C: NDArray[np.float64], R: NDArray[np.float64], Q_diag: NDArray[np.float64], z0: NDArray[np.float64], P0: NDArray[np.float64]):
+        self.model = model
+        ns, n = model.n_states, model.n_nodes
+        self.n_bias = C.shape[0] - 1
+        nz = ns + self.n_bias
+        self.n = nz
+        d = np.ones(nz)
+        d[:n] = BAR  # node pressures in bar inside the filter
+        self._d = d
+        F = np.eye(nz)
+        F[:ns, :ns] = model.F
+        Fs = F * (1.0 / d)[:, None] * d[None, :]
+        self.F = sparse.csr_matrix(np.where(np.abs(Fs) > 1e-15, Fs, 0.0))
+        self.G_old = np.zeros((nz, model.n_inputs))
+        self.G_new = np.zeros((nz, model.n_inputs))
+        self.G_old[:ns] = model.G_old
+        self.G_new[:ns] = model.G_new
+        self.G_old /= d[:, None]
+        self.G_new /= d[:, None]
+        self.C = np.asarray(C, dtype=float) * d[None, :]
+        self.R = np.asarray(R, dtype=float)
+        self.Q_diag = np.asarray(Q_diag, dtype=float) / d**2
+        self.z = np.asarray(z0, dtype=float) / d
+        self.P = np.asarray(P0, dtype=float) / np.outer(d, d)
+
+    @property
+    def x(self) -> NDArray[np.float64]:
+        """Wave-model state in the model's units (pressures in Pa)."""
+        return (self.z * self._d)[: self.model.n_states]
+
+    def set_x(self, x: NDArray[np.float64]) -> None:
+        ns = self.model.n_states
+        self.z[:ns] = np.asarray(x, dtype=float) / self._d[:ns]
+
+    def reset_bias(self, j: int, y_j: float, variance: float) -> None:
+        """Bias of pressure channel ``j`` set so that the channel matches ``y_j`` now, uncorrelated, with ``variance``."""
+        i = self.model.n_states + j
+        row = self.C[1 + j].copy()
+        row[i] = 0.0
+        self.z[i] = y_j - float(row @ self.z)
+        self.P[i, :] = 0.0
+        self.P[:, i] = 0.0
+        self.P[i, i] = variance
+
+    def reopen_g(self, variance: float, age_cycles: int) -> None:
+        """Add ``variance`` (Pa/m)^2 along the state a g_d step ``age_cycles`` old has produced by now."""
+        m = self.model
+        ns = m.n_states
+        w = np.zeros(self.n)
+        w[ns - 1] = 1.0
+        f = np.zeros(self.n)
+        f[: ns - 1] = m.F[: ns - 1, ns - 1] / self._d[: ns - 1]  # one cycle of a unit g_d, scaled units
+        acc = np.zeros(self.n)
+        for _ in range(int(age_cycles)):
+            acc = self.F @ acc + f
+        w += acc
+        self.P = self.P + variance * np.outer(w, w)
+
+    def predict(self, dn_old: NDArray[np.float64], dn_new: NDArray[np.float64]) -> None:
+        self.z = self.F @ self.z + self.G_old @ dn_old + self.G_new @ dn_new
+        FP = self.F @ self.P
+        self.P = (self.F @ FP.T).T
+        self.P = 0.5 * (self.P + self.P.T)
+        self.P[np.diag_indices_from(self.P)] += self.Q_diag
+
+    def innovation(self, y: NDArray[np.float64], use: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        C = self.C[use]
+        e = np.asarray(y, dtype=float)[use] - C @ self.z
+        S = C @ self.P @ C.T + np.diag(self.R[use])
+        return e, S
+
+    def update(self, y: NDArray[np.float64], use: NDArray[np.float64]) -> float:
+        """Measurement update with the outputs selected by the boolean mask ``use``.
+
+        Returns the update of g_d normalised by its standard deviation under
+        the model (k_g e / sqrt(k_g S k_g^T), N(0, 1) while nothing changes):
+        every channel's evidence for a friction change, combined as the
+        filter weighs it, for the jump test.
+        """
+        if not np.any(use):
+            return 0.0
+        C = self.C[use]
+        e, S = self.innovation(y, use)
+        PC = self.P @ C.T
+        K = np.linalg.solve(S, PC.T).T
+        kg = K[self.model.n_states - 1]
+        sd = math.sqrt(max(float(kg @ S @ kg), 1e-300))
+        self.z = self.z + K @ e
+        A = self.P - K @ (C @ self.P)
+        self.P = A - (A @ C.T) @ K.T + K @ np.diag(self.R[use]) @ K.T
+        self.P = 0.5 * (self.P + self.P.T)
+        return float(kg @ e) / sd

@@ -1,7 +1,8 @@
 """The MPC on the wave design model: for a plant whose flow meter sees the stations through pressure waves.
 
-``WaveMpc`` is the ``OperatingController`` that ``AdaptiveMpc`` becomes when
-``[adaptive.wave] enabled = true``. It keeps the structure of the lumped
+``WaveMpc`` is the ``OperatingController`` the registry builds instead of
+``AdaptiveMpc`` when ``[adaptive.wave] enabled = true``; both stand on
+:class:`controller.mpc.base.MpcBase`. It keeps the structure of the lumped
 design (Kalman filter with a disturbance state, steady-state target,
 constrained QP, fallback ladder, safety clamp) and replaces the model:
 
@@ -44,10 +45,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import sparse
 
-from controller.base import ControlOutput, ProcessValues
-from controller.mpc.design_model import BAR, PressureMap, PressureRow, linearise_exact
-from controller.mpc.kalman import InnovationMonitor
-from controller.mpc.ladder import FallbackLadder
+from controller.base import ProcessValues
+from controller.mpc.base import MpcBase
+from controller.mpc.design_model import BAR, PressureRow, linearise_exact
+from controller.mpc.kalman import WaveKalman
 from controller.mpc.qp import (
     Prediction,
     RiseLinearisation,
@@ -61,122 +62,14 @@ from controller.mpc.qp import (
     split_cost,
 )
 from controller.mpc.settings import AdaptiveMpcSettings
-from controller.mpc.step import command_step, target_step
 from controller.mpc.target import SteadyTarget
 from controller.mpc.wave_model import WaveModel
-from controller.safety import SpeedLimits
 from oilline.config import PlantConfig
 from oilline.hydraulics.line import Line
-from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
 
-__all__ = ["WaveKalman", "WaveMpc", "WaveSolution"]
+__all__ = ["WaveMpc", "WaveSolution"]
 
 Array = NDArray[np.float64]
-
-
-class WaveKalman:
-    """Kalman filter on the wave model's state (plus measurement biases), sparse time update.
-
-    z = [x (wave model: node pressures, node flows, g_d), b (one bias per pressure channel)],
-    z(k+1) = F z + G_old dn_old + G_new dn_new + w, y = C z + v. Internally the
-    node pressures are carried in bar (the covariance then spans a few decades,
-    not twenty); ``x`` is in the model's units. The measurement update takes
-    any subset of the outputs (a channel the validation flagged is left out)
-    and keeps the covariance in Joseph form.
-    """
-
-    def __init__(self, model: WaveModel, C: Array, R: Array, Q_diag: Array, z0: Array, P0: Array):
-        self.model = model
-        ns, n = model.n_states, model.n_nodes
-        self.n_bias = C.shape[0] - 1
-        nz = ns + self.n_bias
-        self.n = nz
-        d = np.ones(nz)
-        d[:n] = BAR  # node pressures in bar inside the filter
-        self._d = d
-        F = np.eye(nz)
-        F[:ns, :ns] = model.F
-        Fs = F * (1.0 / d)[:, None] * d[None, :]
-        self.F = sparse.csr_matrix(np.where(np.abs(Fs) > 1e-15, Fs, 0.0))
-        self.G_old = np.zeros((nz, model.n_inputs))
-        self.G_new = np.zeros((nz, model.n_inputs))
-        self.G_old[:ns] = model.G_old
-        self.G_new[:ns] = model.G_new
-        self.G_old /= d[:, None]
-        self.G_new /= d[:, None]
-        self.C = np.asarray(C, dtype=float) * d[None, :]
-        self.R = np.asarray(R, dtype=float)
-        self.Q_diag = np.asarray(Q_diag, dtype=float) / d**2
-        self.z = np.asarray(z0, dtype=float) / d
-        self.P = np.asarray(P0, dtype=float) / np.outer(d, d)
-
-    @property
-    def x(self) -> Array:
-        """Wave-model state in the model's units (pressures in Pa)."""
-        return (self.z * self._d)[: self.model.n_states]
-
-    def set_x(self, x: Array) -> None:
-        ns = self.model.n_states
-        self.z[:ns] = np.asarray(x, dtype=float) / self._d[:ns]
-
-    def reset_bias(self, j: int, y_j: float, variance: float) -> None:
-        """Bias of pressure channel ``j`` set so that the channel matches ``y_j`` now, uncorrelated, with ``variance``."""
-        i = self.model.n_states + j
-        row = self.C[1 + j].copy()
-        row[i] = 0.0
-        self.z[i] = y_j - float(row @ self.z)
-        self.P[i, :] = 0.0
-        self.P[:, i] = 0.0
-        self.P[i, i] = variance
-
-    def reopen_g(self, variance: float, age_cycles: int) -> None:
-        """Add ``variance`` (Pa/m)^2 along the state a g_d step ``age_cycles`` old has produced by now."""
-        m = self.model
-        ns = m.n_states
-        w = np.zeros(self.n)
-        w[ns - 1] = 1.0
-        f = np.zeros(self.n)
-        f[: ns - 1] = m.F[: ns - 1, ns - 1] / self._d[: ns - 1]  # one cycle of a unit g_d, scaled units
-        acc = np.zeros(self.n)
-        for _ in range(int(age_cycles)):
-            acc = self.F @ acc + f
-        w += acc
-        self.P = self.P + variance * np.outer(w, w)
-
-    def predict(self, dn_old: Array, dn_new: Array) -> None:
-        self.z = self.F @ self.z + self.G_old @ dn_old + self.G_new @ dn_new
-        FP = self.F @ self.P
-        self.P = (self.F @ FP.T).T
-        self.P = 0.5 * (self.P + self.P.T)
-        self.P[np.diag_indices_from(self.P)] += self.Q_diag
-
-    def innovation(self, y: Array, use: Array) -> tuple[Array, Array]:
-        C = self.C[use]
-        e = np.asarray(y, dtype=float)[use] - C @ self.z
-        S = C @ self.P @ C.T + np.diag(self.R[use])
-        return e, S
-
-    def update(self, y: Array, use: Array) -> float:
-        """Measurement update with the outputs selected by the boolean mask ``use``.
-
-        Returns the update of g_d normalised by its standard deviation under
-        the model (k_g e / sqrt(k_g S k_g^T), N(0, 1) while nothing changes):
-        every channel's evidence for a friction change, combined as the
-        filter weighs it, for the jump test.
-        """
-        if not np.any(use):
-            return 0.0
-        C = self.C[use]
-        e, S = self.innovation(y, use)
-        PC = self.P @ C.T
-        K = np.linalg.solve(S, PC.T).T
-        kg = K[self.model.n_states - 1]
-        sd = math.sqrt(max(float(kg @ S @ kg), 1e-300))
-        self.z = self.z + K @ e
-        A = self.P - K @ (C @ self.P)
-        self.P = A - (A @ C.T) @ K.T + K @ np.diag(self.R[use]) @ K.T
-        self.P = 0.5 * (self.P + self.P.T)
-        return float(kg @ e) / sd
 
 
 @dataclass
@@ -206,7 +99,7 @@ class WaveSolution:
         return max(self.slack.values(), default=0.0)
 
 
-class WaveMpc:
+class WaveMpc(MpcBase):
     """Adaptive MPC with the wave design model, implementing ``OperatingController``.
 
     Parameters
@@ -220,88 +113,36 @@ class WaveMpc:
         Control cycle. [s]
     """
 
-    name = "mpc"
-
     def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
-        if len(plant_config.pipeline.stations) != 2:
-            raise ValueError("WaveMpc is designed for a line with two stations")
-        self.config = plant_config
-        self.settings = settings
+        super().__init__(plant_config, settings, cycle_s)
         self.ws = settings.wave
-        self.cycle_s = float(cycle_s)
-        self.line = Line.from_config(plant_config)
-        self.limits = SpeedLimits(plant_config, cycle_s)
-        ms = settings.mpc
-        self.pmap = PressureMap(self.line, ms.pressure_margin_bar, ms.suction_margin_bar)
-        self._nu_nominal = plant_config.pipeline.viscosity_m2_s
-        self._speed_min = np.array(self.limits.speed_min)
-        self._speed_max = np.array(self.limits.speed_max)
-        self._step_bar = plant_config.limits.pressure_rate_max_bar_s * cycle_s * ms.pressure_rate_share
-        lad = settings.ladder
-        self.ladder = FallbackLadder(lad.hold_cycles, lad.estimator_fault_hold_cycles, self._speed_min,
-                                     self._speed_max, self.limits.rate_per_cycle)
-        ks = settings.kalman
-        self.monitor = InnovationMonitor(ks.nis_window, ks.nis_window_probability)
         self.model: WaveModel | None = None
         self.kf: WaveKalman | None = None
-        self.last_diagnostics: dict[str, float | str | bool] = {}
         self.last_solution: WaveSolution | None = None
-        self.last_target: SteadyTarget | None = None
         self._live = False
-        self._t_last: float | None = None
-        self._speeds_last: tuple[float, ...] | None = None
-        self._nu_hat = self._nu_nominal
-        self._cusum_hi = self._cusum_lo = 0.0
         self._run_hi = self._run_lo = 0
-        self._jumps = 0
-        self._bias: dict[str, float] = {}
         self._rows_cache: dict[str, _Rows] = {}
-        self._range_cache: dict[int, tuple[float, float] | None] = {}
-        self._ref_cache: tuple[float, float, tuple[float, ...]] | None = None
-        self._unreachable = False
-        self._unreachable_count = 0
-        self._fault_cycles = 0
-        self._commanding = False
         self._setpoint_frame: float | None = None
         self._relin = ""
         self._y_filtered: float | None = None
         self._y_count = 0
         self._gated = np.zeros(0, dtype=int)
 
-    # ------------------------------------------------------------------ protocol
-    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
-        def solve(obs):
-            speeds = np.asarray(obs["speeds"], dtype=float)
-            lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
-            target = self._target(setpoint_m3_s, lin)
-            return self._solve(speeds, np.asarray(applied, dtype=float), target), target
+    # ------------------------------------------------------------------ the base's hooks
+    def _plan(self, obs: dict, setpoint: float, applied) -> tuple[WaveSolution, SteadyTarget]:
+        speeds = np.asarray(obs["speeds"], dtype=float)
+        lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
+        target = self._target(setpoint, lin)
+        return self._solve(speeds, np.asarray(applied, dtype=float), target), target
 
-        return command_step(self, pv, setpoint_m3_s, applied, lambda: self._observe(pv, setpoint_m3_s, applied), solve)
-
-    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
-        self._commanding = False
-        self.ladder.reset()
-        self.last_solution = None
-        obs = self._observe(pv, setpoint_m3_s, applied)
-        self._estimator_fault()
-        self.last_diagnostics = self._diagnostics(obs, None, None, 0)
+    def _reinitialise(self) -> bool:
+        """A lasting fault: the filter starts again from a steady state at the next cycle."""
+        self._live = False
+        self._nu_hat = self._nu_lin
+        self.monitor.reset()
+        return True
 
     # ------------------------------------------------------------------ model
-    def _feasible_range(self, nu: float) -> tuple[float, float] | None:
-        key = round(math.log(nu) / math.log(1.01))
-        if key not in self._range_cache:
-            try:
-                self._range_cache[key] = feasible_flow_range(self.line, nu, self.settings.mpc.suction_margin_bar)
-            except ValueError:
-                self._range_cache[key] = None
-        return self._range_cache[key]
-
-    def _operating_point(self, setpoint: float, nu: float) -> tuple[float, tuple[float, ...]]:
-        rng = self._feasible_range(nu)
-        q = setpoint if rng is None else min(max(setpoint, rng[0]), rng[1])
-        sp = steady_point_for_flow(self.line, q, nu, "centre", self.settings.mpc.suction_margin_bar)
-        return q, sp.speeds
-
     def _build_model(self, setpoint: float, nu: float) -> None:
         """A new wave model at the operating point of a setpoint, the state carried over in absolute terms."""
         q0, n0 = self._operating_point(setpoint, nu)
@@ -458,14 +299,6 @@ class WaveMpc:
         return out
 
     # ------------------------------------------------------------------ observe
-    def _measured_speeds(self, pv: ProcessValues, applied) -> tuple[float, ...]:
-        out = []
-        for k, st in enumerate(self.config.pipeline.stations):
-            tag = f"{st.name.lower()}_speed"
-            v = pv.speeds[k]
-            out.append(float(applied[k]) if tag in pv.bad or not math.isfinite(v) else float(v))
-        return tuple(out)
-
     def _flow_estimate(self) -> float:
         if self.kf is None:
             return self.model.flow_m3_s
@@ -503,7 +336,8 @@ class WaveMpc:
         self._cusum_hi = self._cusum_lo = 0.0
         self._run_hi = self._run_lo = 0
 
-    def _observe(self, pv: ProcessValues, setpoint: float, applied) -> dict:
+    def _observe(self, pv: ProcessValues, setpoint: float, applied, operating: bool = True) -> dict:
+        # (The wave design observes the same whether it commands or tracks.)
         ks = self.settings.kalman
         speeds = self._measured_speeds(pv, applied)
         flow_ok = pv.flow_ok and math.isfinite(pv.flow_m3_s)
@@ -611,14 +445,7 @@ class WaveMpc:
         if gain == 0.0 or not self._live:
             return
         lim = self.settings.mpc.pressure_bias_max_bar
-        st = self.config.pipeline.stations
-        measured = {
-            f"{st[0].name.lower()}_discharge_pressure_bar": pv.discharge_bar[0],
-            f"{st[1].name.lower()}_suction_pressure_bar": pv.suction_bar[1],
-            f"{st[1].name.lower()}_discharge_pressure_bar": pv.discharge_bar[1],
-        }
-        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
-            measured[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        measured = self._measured_pressures(pv)
         p_now = self._node_pressures_now()
         rows = [r for r in (*self.pmap.station_rows, *self.pmap.node_rows) if r.tag in measured]
         for wr in self._wave_rows(rows):
@@ -631,26 +458,7 @@ class WaveMpc:
             b = self._bias.get(r.name, 0.0)
             self._bias[r.name] = min(max(b + gain * (err - b), -lim), lim)
 
-    def _estimator_fault(self) -> bool:
-        f = self.settings.kalman.viscosity_plausible_factor
-        implausible = not (self._nu_nominal / f <= self._nu_hat <= self._nu_nominal * f)
-        fault = self.monitor.fault or implausible
-        self._fault_cycles = self._fault_cycles + 1 if fault else 0
-        if self._fault_cycles >= self.settings.kalman.fault_reinit_cycles:
-            self._live = False
-            self._nu_hat = self._nu_lin
-            self.monitor.reset()
-            self._fault_cycles = 0
-        return fault
-
     # ------------------------------------------------------------------ target
-    def _reference_speeds(self, flow: float) -> tuple[float, ...]:
-        c = self._ref_cache
-        if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > 0.01:
-            sp = steady_point_for_flow(self.line, flow, self._nu_hat, "centre", self.settings.mpc.suction_margin_bar)
-            self._ref_cache = (flow, self._nu_hat, sp.speeds)
-        return self._ref_cache[2]
-
     def _disturbance_flow(self) -> float:
         """Steady metered-flow change the estimated friction disturbance causes at fixed speeds. [m^3/s]"""
         return float(self.model.disturbance_gain * self.kf.x[-1])
@@ -658,7 +466,7 @@ class WaveMpc:
     def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
         lm = self.lumped
         d = self._disturbance_flow() * (1.0 - lm.a)  # the lumped target's d: q_off = d / (1 - a)
-        return target_step(self, lm, d, setpoint, lin)
+        return self._steady_target(lm, d, setpoint, lin)
 
     # ------------------------------------------------------------------ QP
     def _free_operator(self, key) -> tuple[Array, Array]:
