@@ -54,6 +54,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_moc_closed_loop": (UNIT,),           # controllers against the MOC plant (offline loop)
     "test_mpc_qp": (UNIT,),                    # MPC formulation, real QPs
     "test_mpc_closed_loop": (UNIT,),           # MPC against the lumped plant (in-process harness)
+    "test_mpc_diagnostics": (UNIT,),           # the MPC's typed cycle report and its mapping
     "test_mpc_warm_restart": (UNIT,),          # MPC state saved and restored
     "test_mpc_viscosity_seed": (UNIT,),        # the cold start's viscosity from the steady balance
     "test_noise_adaptation": (UNIT,),          # meter noise learned from the innovations

@@ -41,6 +41,7 @@ from controller.mpc.design_model import (
     linearise_study,
     viscosity_from_balance,
 )
+from controller.mpc.diagnostics import MpcDiagnostics, TargetReport
 from controller.mpc.kalman import (
     KalmanFilter,
     NoiseEstimator,
@@ -530,44 +531,38 @@ class AdaptiveMpc(MpcBase):
 
     # ------------------------------------------------------------------ report
     def _diagnostics(self, obs: _Observation, sol: MpcSolution | None, target: SteadyTarget | None,
-                     rung: int) -> dict[str, float | str | bool]:
+                     rung: int) -> MpcDiagnostics:
         m, kf = self.model, self.kf
         d = float(kf.x[1])
-        diag: dict[str, float | str | bool] = {
-            "flow_estimate_m3_s": self._flow_estimate(),
-            "disturbance_estimate_m3_s": d + self._d_report_offset,
-            "disturbance_frame_m3_s": d,
-            "a_hat": float(m.a),
-            "b1": float(m.b[0]),
-            "b2": float(m.b[1]),
-            "design_time_constant_s": float(m.time_constant_s),
-            "nis": float(obs.nis) if math.isfinite(obs.nis) else 0.0,
-            "nis_window_mean": float(self.monitor.mean),
-            "nis_window_bound": float(self.monitor.bound),
-            "kf_updated": bool(obs.kf_updated),
-            "kf_outlier": bool(obs.outlier),
-            "rls": obs.rls_reason,
-            "relinearised": obs.relinearised,
-            "viscosity_estimate_m2_s": float(self._nu_hat),
-            "operating_point_m3_s": float(m.flow_m3_s),
-            "qp_status": "" if sol is None else sol.status,
-            "qp_solve_ms": 0.0 if sol is None else float(sol.solve_ms),
-            "qp_iterations": -1.0 if sol is None else float(sol.iterations),
-            "qp_rows": 0.0 if sol is None else float(sol.n_rows),
-            "fallback_rung": float(rung),
-            "slack_max": 0.0 if sol is None or not sol.ok else float(sol.slack_max),
-            "setpoint_unreachable": bool(self._unreachable),
-            "detectable": bool(self._detectable),
-            "estimator_fault": bool(self._fault_cycles > 0),
-            "disturbance_jumps": float(self._jumps),
-        }
-        if target is not None:
-            diag["target_flow_m3_s"] = float(target.flow_m3_s)
-            diag["target_speed_nps1"] = float(target.speeds[0])
-            diag["target_speed_nps2"] = float(target.speeds[1])
-            diag["target_status"] = target.status
-            diag["target_solve_ms"] = float(target.solve_ms)
-        if sol is not None and sol.ok:
-            for g, v in sol.slack.items():
-                diag[f"slack_{g}"] = float(v)
-        return diag
+        return MpcDiagnostics(
+            flow_estimate_m3_s=self._flow_estimate(),
+            disturbance_estimate_m3_s=d + self._d_report_offset,
+            disturbance_frame_m3_s=d,
+            a_hat=float(m.a),
+            b1=float(m.b[0]),
+            b2=float(m.b[1]),
+            design_time_constant_s=float(m.time_constant_s),
+            nis=float(obs.nis) if math.isfinite(obs.nis) else 0.0,
+            nis_window_mean=float(self.monitor.mean),
+            nis_window_bound=float(self.monitor.bound),
+            kf_updated=bool(obs.kf_updated),
+            kf_outlier=bool(obs.outlier),
+            rls=obs.rls_reason,
+            relinearised=obs.relinearised,
+            viscosity_estimate_m2_s=float(self._nu_hat),
+            operating_point_m3_s=float(m.flow_m3_s),
+            qp_status="" if sol is None else sol.status,
+            qp_solve_ms=0.0 if sol is None else float(sol.solve_ms),
+            qp_iterations=-1.0 if sol is None else float(sol.iterations),
+            qp_rows=0.0 if sol is None else float(sol.n_rows),
+            fallback_rung=float(rung),
+            slack_max=0.0 if sol is None or not sol.ok else float(sol.slack_max),
+            setpoint_unreachable=bool(self._unreachable),
+            detectable=bool(self._detectable),
+            estimator_fault=bool(self._fault_cycles > 0),
+            disturbance_jumps=float(self._jumps),
+            target=None if target is None else TargetReport(
+                float(target.flow_m3_s), tuple(float(n) for n in target.speeds), target.status,
+                float(target.solve_ms)),
+            slack={g: float(v) for g, v in sol.slack.items()} if sol is not None and sol.ok else {},
+        )

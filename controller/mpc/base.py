@@ -17,6 +17,7 @@ import numpy as np
 
 from controller.base import ControlOutput, ProcessValues
 from controller.mpc.design_model import PressureMap
+from controller.mpc.diagnostics import MpcDiagnostics
 from controller.mpc.kalman import InnovationMonitor
 from controller.mpc.ladder import FallbackLadder, LadderStep
 from controller.mpc.qp import RiseLinearisation
@@ -76,7 +77,10 @@ class MpcBase:
                                      self._speed_max, self.limits.rate_per_cycle)
         ks = settings.kalman
         self.monitor = InnovationMonitor(ks.nis_window, ks.nis_window_probability)
+        self.last_report: MpcDiagnostics | None = None
+        """The last cycle's report as its typed record."""
         self.last_diagnostics: dict[str, float | str | bool] = {}
+        """The same as the mapping the core, the historian and the outputs read."""
         self.last_solution: Any = None
         self.last_target: SteadyTarget | None = None
         self._t_last: float | None = None
@@ -106,7 +110,7 @@ class MpcBase:
         """Start the estimator again after a lasting fault; False when there is nothing to start from yet."""
         raise NotImplementedError
 
-    def _diagnostics(self, obs: Any, sol: Any, target: SteadyTarget | None, rung: int) -> dict[str, float | str | bool]:
+    def _diagnostics(self, obs: Any, sol: Any, target: SteadyTarget | None, rung: int) -> MpcDiagnostics:
         raise NotImplementedError
 
     def _flow_estimate(self) -> float:
@@ -143,7 +147,8 @@ class MpcBase:
         out = clamp_speeds(lad.speeds, applied, self.limits, running=pv.running)
         if lad.rung < 2:
             self.ladder.record_safe(out)
-        diag = self._diagnostics(obs, sol, target, lad.rung)
+        self.last_report = self._diagnostics(obs, sol, target, lad.rung)
+        diag = self.last_report.as_dict()
         diag["cycle_compute_ms"] = (time.perf_counter() - t0) * 1e3
         self.last_diagnostics = diag
         status = ladder_status(lad.rung, fault, self._unreachable)
@@ -156,7 +161,8 @@ class MpcBase:
         self.last_solution = None
         obs = self._observe(pv, setpoint_m3_s, applied, operating=False)
         self._estimator_fault()
-        self.last_diagnostics = self._diagnostics(obs, None, None, 0)
+        self.last_report = self._diagnostics(obs, None, None, 0)
+        self.last_diagnostics = self.last_report.as_dict()
 
     # ------------------------------------------------------------------ shared pieces
     def _plausible_viscosity(self) -> tuple[float, float]:

@@ -48,6 +48,7 @@ from scipy import sparse
 from controller.base import ProcessValues
 from controller.mpc.base import MpcBase
 from controller.mpc.design_model import BAR, PressureRow, linearise_exact
+from controller.mpc.diagnostics import MpcDiagnostics, TargetReport
 from controller.mpc.kalman import WaveKalman
 from controller.mpc.qp import (
     Prediction,
@@ -575,48 +576,41 @@ class WaveMpc(MpcBase):
 
     # ------------------------------------------------------------------ report
     def _diagnostics(self, obs: dict, sol: WaveSolution | None, target: SteadyTarget | None,
-                     rung: int) -> dict[str, float | str | bool]:
+                     rung: int) -> MpcDiagnostics:
         m = self.model
         g_d = float(self.kf.x[-1]) if self.kf is not None else 0.0
         nis = obs["nis"]
-        diag: dict[str, float | str | bool] = {
-            "flow_estimate_m3_s": self._flow_estimate(),
+        return MpcDiagnostics(
+            flow_estimate_m3_s=self._flow_estimate(),
             # Relative to the friction at the nominal viscosity: continuous across re-linearisations.
-            "disturbance_estimate_m3_s": float(m.disturbance_gain * (g_d + self._ref_g - self._g_nominal)),
-            "friction_disturbance_pa_m": g_d,
-            "a_hat": float(self.lumped.a),
-            "design_model": "wave",
-            "wave_delays_s": ",".join(f"{d:g}" for d in m.input_delays_s),
-            "nis": float(nis) if math.isfinite(nis) else 0.0,
-            "nis_window_mean": float(self.monitor.mean),
-            "nis_window_bound": float(self.monitor.bound),
-            "kf_updated": bool(obs["kf_updated"]),
-            "kf_outlier": bool(obs["outlier"]),
-            "kf_live": bool(self._live),
-            "relinearised": self._relin,
-            "viscosity_estimate_m2_s": float(self._nu_hat),
-            "operating_point_m3_s": float(m.flow_m3_s),
-            "qp_status": "" if sol is None else sol.status,
-            "qp_solve_ms": 0.0 if sol is None else float(sol.solve_ms),
-            "qp_iterations": -1.0,
-            "qp_rows": 0.0 if sol is None else float(sol.n_rows),
-            "fallback_rung": float(rung),
-            "slack_max": 0.0 if sol is None or not sol.ok else float(sol.slack_max),
-            "setpoint_unreachable": bool(self._unreachable),
-            "detectable": True,
-            "estimator_fault": bool(self._fault_cycles > 0),
-            "disturbance_jumps": float(self._jumps),
-        }
-        if target is not None:
-            diag["target_flow_m3_s"] = float(target.flow_m3_s)
-            diag["target_speed_nps1"] = float(target.speeds[0])
-            diag["target_speed_nps2"] = float(target.speeds[1])
-            diag["target_status"] = target.status
-        if sol is not None and sol.ok:
-            for g, v in sol.slack.items():
-                diag[f"slack_{g}"] = float(v)
-        return diag
-
+            disturbance_estimate_m3_s=float(m.disturbance_gain * (g_d + self._ref_g - self._g_nominal)),
+            friction_disturbance_pa_m=g_d,
+            a_hat=float(self.lumped.a),
+            design_model="wave",
+            wave_delays_s=",".join(f"{d:g}" for d in m.input_delays_s),
+            nis=float(nis) if math.isfinite(nis) else 0.0,
+            nis_window_mean=float(self.monitor.mean),
+            nis_window_bound=float(self.monitor.bound),
+            kf_updated=bool(obs["kf_updated"]),
+            kf_outlier=bool(obs["outlier"]),
+            kf_live=bool(self._live),
+            relinearised=self._relin,
+            viscosity_estimate_m2_s=float(self._nu_hat),
+            operating_point_m3_s=float(m.flow_m3_s),
+            qp_status="" if sol is None else sol.status,
+            qp_solve_ms=0.0 if sol is None else float(sol.solve_ms),
+            qp_iterations=-1.0,
+            qp_rows=0.0 if sol is None else float(sol.n_rows),
+            fallback_rung=float(rung),
+            slack_max=0.0 if sol is None or not sol.ok else float(sol.slack_max),
+            setpoint_unreachable=bool(self._unreachable),
+            detectable=True,
+            estimator_fault=bool(self._fault_cycles > 0),
+            disturbance_jumps=float(self._jumps),
+            target=None if target is None else TargetReport(
+                float(target.flow_m3_s), tuple(float(n) for n in target.speeds), target.status),
+            slack={g: float(v) for g, v in sol.slack.items()} if sol is not None and sol.ok else {},
+        )
 
 def _viscosity_for_gradient(line: Line, flow_m3_s: float, gradient_pa_m: float, nu_guess: float) -> float | None:
     """Viscosity at which the friction gradient at ``flow_m3_s`` equals ``gradient_pa_m``. [m^2/s]
