@@ -46,7 +46,7 @@ class ProcessValues:
 class ControlOutput:
     """A controller's proposal for this cycle, before the safety clamp."""
 
-    speeds: tuple[float, float]
+    speeds: tuple[float, ...]
     status: str = "ok"
     """``ok``, ``setpoint_unreachable``, or a fault description."""
     diagnostics: dict[str, float | str | bool] = field(default_factory=dict)
@@ -58,10 +58,10 @@ class OperatingController(Protocol):
 
     name: str
 
-    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
+    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> ControlOutput:
         """Propose speeds for this cycle; ``applied`` are the speeds commanded last cycle."""
         ...
 
-    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
+    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> None:
         """Follow the plant while another mode is in command, for a bumpless take-over."""
         ...

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from controller.base import OperatingController, ProcessValues
 from controller.lineup import LineupAnalysis
-from controller.lineup_plan import LineupPlanner
+from controller.lineup_plan import LineupChange, LineupPlanner
 from controller.lineup_trim import ChangeTrim
 from controller.modes import Mode, ModeMachine, Transition
 from controller.mpc.design_model import viscosity_from_balance
@@ -106,7 +106,7 @@ class ControlCore:
         self.lineups = LineupAnalysis(plant, settings.split.suction_margin_bar, settings.lineup.pressure_margin_bar)
         self.planner = LineupPlanner(self.lineups, self.split, settings.lineup, cycle_s)
         self._trim = ChangeTrim(cycle_s, self.pid.tuning.kc, self.pid.tuning.ti_s, settings.pid.derivative_filter_s)
-        self._trim_for = None  # the change the trim runs for: every change starts it from zero
+        self._trim_for: LineupChange | None = None  # the change the trim runs for: every change starts it from zero
         self.viscosity_m2_s = plant.pipeline.viscosity_m2_s
         """The line's viscosity from the steady balance of the reconciled flow and the speeds. [m^2/s]"""
         self._nu_samples = 0
@@ -443,7 +443,7 @@ class ControlCore:
             if self._plan is None:
                 raise RuntimeError(f"{mode} without a speed plan")
             tau = t_s - self._plan_t0
-            planned = (True, self._plan.nps2_running(tau))
+            planned: tuple[bool, ...] = (True, self._plan.nps2_running(tau))
             if mode == Mode.STOPPING:
                 planned = tuple(p and was for p, was in zip(planned, self._stop_running, strict=True))
             self.run = tuple(r and k not in self.lost for k, r in enumerate(planned))
@@ -513,6 +513,7 @@ class ControlCore:
         map when it is done."""
         planner = self.planner
         ch = planner.change
+        assert ch is not None  # called only while a change is in progress
         speeds, run = planner.change_speeds(t_s)
         if ch is not self._trim_for:
             self._trim_for = ch

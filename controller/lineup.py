@@ -158,10 +158,11 @@ class LineupAnalysis:
                 i = int(self._idx[k])
                 row(up[i], i, -1.0, self._p_max)  # discharge of k <= P_max
                 row(np.eye(m)[j], None, 0.0, self._dp_max)  # rise of k <= dP max
-                if self._s_min[k] is not None and k > 0:
-                    row(-(up[i] - np.eye(m)[j]), i, 1.0, -self._s_min[k])  # suction of k >= its minimum
-            for i in np.flatnonzero(self._mask):
-                row(-up[i], int(i), 1.0, -self._p_min)  # line >= P_min on the route
+                s_min = self._s_min[k]
+                if s_min is not None and k > 0:
+                    row(-(up[i] - np.eye(m)[j]), i, 1.0, -s_min)  # suction of k >= its minimum
+            for node in np.flatnonzero(self._mask):
+                row(-up[node], int(node), 1.0, -self._p_min)  # line >= P_min on the route
             for i in range(nodes):
                 row(up[i], i, -1.0, self._p_max)  # line <= P_max everywhere
             self._rows_cache[key] = (np.array(A), np.array(S), np.array(const))
@@ -358,8 +359,9 @@ class LineupAnalysis:
         ok &= np.all(p <= self._p_max + 1e-12, axis=0)
         if np.any(self._mask):
             ok &= np.all(p[self._mask] >= self._p_min - 1e-12, axis=0)
-        if self._s_min[k] is not None and k > 0:
-            ok &= p[self._idx[k]] - rise >= self._s_min[k] - 1e-12
+        s_min = self._s_min[k]
+        if s_min is not None and k > 0:
+            ok &= p[self._idx[k]] - rise >= s_min - 1e-12
         return ok
 
 

@@ -114,7 +114,7 @@ class PidController:
         0.011 m3/s of meter noise that moved the flow 15 l/s, outside the band, for a minute)."""
         return self._tracked_samples < self.settings.settle_samples
 
-    def _demand(self, pv: ProcessValues, setpoint: float) -> tuple[float, float]:
+    def _demand(self, pv: ProcessValues, setpoint: float) -> tuple[float, ...]:
         t = self.tuning
         error = setpoint - pv.flow_m3_s
         filtered = self._filter(pv.flow_m3_s)
@@ -123,7 +123,7 @@ class PidController:
             deriv = -t.kc * t.td_s * (filtered - self._last_filtered) / self.cycle_s
         return setpoint + t.kc * error + self._integral + deriv, error
 
-    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
+    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> ControlOutput:
         t = self.tuning
         if not pv.flow_ok:
             # No credible flow: hold the applied speeds and the integrator as they are.
@@ -153,7 +153,7 @@ class PidController:
         saturated = (self._excess > tol and self._short > tol) or (self._excess < -tol and self._short < -tol)
         self._saturated_cycles = self._saturated_cycles + 1 if saturated else 0
         unreachable = self._reachability(setpoint_m3_s)
-        diag = {"pid_demand_m3_s": demand, "setpoint_unreachable": unreachable,
+        diag: dict[str, float | str | bool] = {"pid_demand_m3_s": demand, "setpoint_unreachable": unreachable,
                 "target_flow_m3_s": self.split.clip(setpoint_m3_s)}
         return ControlOutput(speeds=speeds, status="setpoint_unreachable" if unreachable else "ok", diagnostics=diag)
 
@@ -191,7 +191,7 @@ class PidController:
         inside = min(max(setpoint_m3_s, lo + 0.1 * (hi - lo)), hi - 0.1 * (hi - lo))  # the slope needs room
         self.tuning = simc_tuning(demand_map, inside, self.settings)
 
-    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
+    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> None:
         """Set the integrator so that the next output equals what is applied now (bumpless).
 
         The integrator is set from the flow low-passed over ``TRACKING_FILTER_S``,

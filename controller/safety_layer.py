@@ -216,7 +216,10 @@ class SafetyLayer:
         station_off = ~on
         suction_off = ~on | ~self._has_suction_limit
         rate_off = ~(on & state.actual_on)
-        gs, js, kinds, labels = [], [], [], []
+        gs: list[np.ndarray] = []
+        js: list[np.ndarray] = []
+        kinds: list[int] = []
+        labels: list[tuple[str, str, float | None]] = []
         for dq in state.flow_offsets:
             q_now = max(state.flow + dq, 0.0)
             base, _, _ = self._rises(state.speeds0, q_now, state.actual_on)

@@ -13,7 +13,12 @@ import numpy as np
 from oilline.config import PlantConfig
 from oilline.hydraulics.line import BAR, Line
 from oilline.hydraulics.pump import speed_for_pressure_rise
-from oilline.hydraulics.steady import feasible_flow_range, steady_flow, steady_point_for_flow
+from oilline.hydraulics.steady import (
+    SplitRule,
+    feasible_flow_range,
+    steady_flow,
+    steady_point_for_flow,
+)
 
 __all__ = ["SplitMap"]
 
@@ -21,7 +26,7 @@ __all__ = ["SplitMap"]
 class SplitMap:
     """Speeds for a flow demand under the configured split rule, and NPS-1-alone speeds."""
 
-    def __init__(self, config: PlantConfig, rule: str = "centre", suction_margin_bar: float = 0.5, points: int = 121):
+    def __init__(self, config: PlantConfig, rule: SplitRule = "centre", suction_margin_bar: float = 0.5, points: int = 121):
         self.config = config
         self.line = Line.from_config(config)
         self.viscosity_m2_s = config.pipeline.viscosity_m2_s
@@ -33,7 +38,7 @@ class SplitMap:
         self.rule = rule
         self.suction_margin_bar = suction_margin_bar
 
-    def speeds(self, flow_m3_s: float) -> tuple[float, float]:
+    def speeds(self, flow_m3_s: float) -> tuple[float, ...]:
         q = min(max(flow_m3_s, self.flow_min_m3_s), self.flow_max_m3_s)
         return float(np.interp(q, self._q, self._n1)), float(np.interp(q, self._q, self._n2))
 

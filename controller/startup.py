@@ -43,7 +43,7 @@ class SpeedPlan:
     def duration_s(self) -> float:
         return float(self.t_s[-1])
 
-    def speeds(self, t_s: float) -> tuple[float, float]:
+    def speeds(self, t_s: float) -> tuple[float, ...]:
         return float(np.interp(t_s, self.t_s, self.n1)), float(np.interp(t_s, self.t_s, self.n2))
 
     def nps2_running(self, t_s: float) -> bool:
@@ -119,7 +119,7 @@ def _head_alone_plan(split: SplitMap, head_map, setpoint_m3_s: float, duration_s
 
 
 def stop_plan(
-    split: SplitMap, speeds: tuple[float, float], flow_m3_s: float, duration_s: float, settings: StartupSettings,
+    split: SplitMap, speeds: tuple[float, ...], flow_m3_s: float, duration_s: float, settings: StartupSettings,
     viscosity_m2_s: float | None = None,
 ) -> SpeedPlan:
     """From the current speeds down the start-up path to rest within ``duration_s``.

@@ -242,7 +242,7 @@ def judge(sc: Scenario, rec, metrics: dict, feasible: bool, crit: Criteria = Cri
     unexplained = [tr for tr in handovers
                    if not any(tf - 1e-9 <= tr["t_s"] < tf + crit.settle_after_event_s for tf in faults)
                    and not _planned(tr["reason"])]
-    out = {
+    out: dict[str, Any] = {
         "limit_violation_cycles": int(metrics["limit_violation_cycles"]),
         "outside_band_quiet_s": float(np.count_nonzero(outside) * sc.cycle_s),
         "handovers": len(handovers),

@@ -106,9 +106,8 @@ def _scaled_service_config(args: argparse.Namespace) -> tuple[Path, str] | None:
     from controller.service.config import CycleConfig, PlantLinkConfig, load_service_config
     from oilline.config import default_config_dir, read_toml
 
-    path = Path(args.config) if args.config else default_config_dir() / "service.toml"
-    if not args.config and not path.exists():
-        path = None
+    default = default_config_dir() / "service.toml"
+    path: Path | None = Path(args.config) if args.config else default if default.exists() else None
     overrides = {"cycle.time_scale": args.time_scale, "cycle.lockstep": args.lockstep}
     try:
         load_service_config(path, overrides)

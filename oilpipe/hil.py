@@ -438,7 +438,7 @@ class HilRun:
             cycles = await pipeline.get_child([f"{ns}:CycleCount"])
             while events and ctl.alive():
                 dv = await cycles.read_data_value(raise_on_bad_status=False)
-                if not dv.StatusCode.is_good() or dv.Value is None or dv.Value.Value is None:
+                if dv.StatusCode is None or not dv.StatusCode.is_good() or dv.Value is None or dv.Value.Value is None:
                     # Not published yet (UncertainInitialValue before the controller's first cycle): not yet.
                     await asyncio.sleep(period)
                     continue
@@ -521,8 +521,8 @@ class HilRun:
 
         truth: dict[float, dict] = {}
         with open(self.work / "truth.jsonl") as fh:
-            for line in fh:
-                row = json.loads(line)
+            for text in fh:
+                row = json.loads(text)
                 truth[round(row["t_s"], 3)] = row
         line = Line.from_config(plant_config)
         cycles = read_cycles(self.work / "historian.sqlite")

@@ -20,6 +20,7 @@ import math
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from oilline.config import ConfigError
 
@@ -125,7 +126,7 @@ def _export(args: argparse.Namespace, path: Path) -> int:
     from controller.service.historian import historian_tags, iter_export_cycles, iter_export_events
     from oilpipe.cliutil import check_out_dir
 
-    window: dict[str, float | None] = {"wall_from": None, "wall_to": None, "t_from": None, "t_to": None}
+    window: dict[str, Any] = {"wall_from": None, "wall_to": None, "t_from": None, "t_to": None}
     for option, text, end in (("--from", args.t_from, "from"), ("--to", args.t_to, "to")):
         if text is not None:
             clock, value = parse_time(text, option)
@@ -148,7 +149,7 @@ def _export(args: argparse.Namespace, path: Path) -> int:
         check_out_dir(out.parent if str(out.parent) else Path("."), "--out")
     rows = (iter_export_events(path, run_id=args.run, **window) if args.events
             else iter_export_cycles(path, tags, run_id=args.run, **window))
-    n = _write_parquet(rows, out) if args.format == "parquet" else _write_csv(rows, out)
+    n = _write_parquet(rows, out) if args.format == "parquet" and out is not None else _write_csv(rows, out)
     if out is not None:
         print(f"historian export: {n} {'events' if args.events else 'cycles'} to {out}", file=sys.stderr)
     return 0

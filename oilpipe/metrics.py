@@ -103,7 +103,7 @@ def k_dist(error_after: Array, disturbance_amplitude: float) -> float | None:
     return float(np.max(np.abs(error_after)) / abs(disturbance_amplitude))
 
 
-def percentiles_ms(samples_ms: Sequence[float]) -> dict[str, float]:
+def percentiles_ms(samples_ms: Sequence[float] | np.ndarray) -> dict[str, float]:
     a = np.asarray(samples_ms, dtype=float)
     if a.size == 0:
         return {"p50": math.nan, "p99": math.nan, "max": math.nan}

@@ -140,7 +140,7 @@ def _status_changes(rec) -> list[dict]:
 
 def run_timeline(rec) -> list[dict]:
     """The events of one run, in time order (the runner's own list if it kept one)."""
-    kept = getattr(rec, "timeline", None)
+    kept = rec.timeline
     if kept is not None:
         return list(kept)
     out = scenario_timeline(rec.scenario)
@@ -153,10 +153,10 @@ def run_timeline(rec) -> list[dict]:
 
 def run_title(records) -> tuple[str, str]:
     """(title, one-line description of how the run was made)."""
-    info = getattr(records[0], "run_info", None) or {"kind": "study"}
+    info = records[0].run_info or {"kind": "study"}
     sc = records[0].scenario
     if info.get("kind") == "hil":
-        proto = {"modbus": "Modbus TCP", "opcua": "OPC UA"}.get(info.get("io"), str(info.get("io")))
+        proto = {"modbus": "Modbus TCP", "opcua": "OPC UA"}.get(str(info.get("io")), str(info.get("io")))
         clock = "lockstep" if info.get("lockstep") else f"time scale {info.get('time_scale', 1):g}x"
         how = (f"hardware-in-the-loop: plant and controller as two processes on {proto}, {clock}, "
                f"operator actions via {'the OPC UA dispatch server' if info.get('operator') == 'opcua' else 'the controller scenario script'}")
@@ -371,7 +371,7 @@ def write_report(records, doc: dict, out: Path) -> Path:
     sc = records[0].scenario
     title, how = run_title(records)
     whose = f", of the {records[-1].controller} run" if len(records) > 1 else ""
-    info = getattr(records[0], "run_info", None) or {}
+    info = records[0].run_info or {}
     extra = ""
     if info.get("kind") == "hil":
         extra = (f" Station watchdog events: {info.get('watchdog_events', 0)}; controller cycles "

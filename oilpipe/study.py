@@ -69,6 +69,10 @@ class RunRecord:
     profiles: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
     transitions: list[dict] = field(default_factory=list)
     wall_s: float = 0.0
+    timeline: list[dict] | None = None
+    """What happened when, for the report (a HIL run fills it from its logs)."""
+    run_info: dict | None = None
+    """How the run was made, for the report (a HIL run: its transport and clock)."""
 
     def column(self, name: str) -> np.ndarray:
         return np.array([r[name] for r in self.rows], dtype=float)
@@ -99,7 +103,7 @@ def record_row(
     out: PlantOutputs,
     flow_measured_m3_s: float | None,
     setpoint_m3_s: float,
-    speed_cmd: tuple[float, float],
+    speed_cmd: tuple[float, ...],
     diagnostics: dict,
     mode: str,
     status: str,

@@ -14,8 +14,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("oilline", "oilpipe", "controller", "plant_sim")
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
-TYPED = ("oilline", "plant_sim")
-"""The packages mypy checks (pyproject.toml, ``[tool.mypy]``); docs/architecture.md says which are not yet."""
+TYPED = ("oilline", "plant_sim", "controller", "oilpipe")
+"""The packages mypy checks (pyproject.toml, ``[tool.mypy]``; the modules not yet typed clean are named there)."""
 
 
 def _contracts() -> dict[str, dict]:
@@ -100,12 +100,16 @@ def test_the_typed_packages_type_check_and_a_type_error_fails_them(tmp_path):
     broken = tmp_path / "tree"
     for pkg in TYPED:
         shutil.copytree(ROOT / pkg, broken / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    # A wrong type in the control core is found as well as in the ground.
+    with open(broken / "controller" / "split.py", "a") as fh:
+        fh.write("\n\ndef _station_count(plant: PlantConfig) -> str:\n    return len(plant.pipeline.stations)\n")
     shutil.copy(ROOT / "pyproject.toml", broken / "pyproject.toml")
     with open(broken / "oilline" / "signals.py", "a") as fh:
         fh.write("\n\ndef _speed_of(name: str) -> float:\n    return name\n")
     out = _mypy(broken, tmp_path / "cache-broken")
     assert out.returncode != 0
     assert 'oilline/signals.py' in out.stdout and "Incompatible return value type" in out.stdout, out.stdout
+    assert "controller/split.py" in out.stdout, out.stdout
 
 
 def test_both_mpc_designs_stand_on_one_base_and_copy_none_of_it():

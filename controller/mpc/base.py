@@ -122,7 +122,7 @@ class MpcBase:
         return False
 
     # ------------------------------------------------------------------ protocol
-    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> ControlOutput:
+    def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> ControlOutput:
         """One cycle in command: observe, check the estimator, target and QP, ladder, clamp, and say why."""
         t0 = time.perf_counter()
         if not self._commanding:
@@ -154,7 +154,7 @@ class MpcBase:
         status = ladder_status(lad.rung, fault, self._unreachable)
         return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
 
-    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, float]) -> None:
+    def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> None:
         """Follow the plant while another mode commands: estimates stay warm, the ladder starts afresh."""
         self._commanding = False
         self.ladder.reset()
@@ -226,8 +226,8 @@ class MpcBase:
         c = self._ref_cache
         if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > 0.01:
             sp = steady_point_for_flow(self.line, flow, self._nu_hat, "centre", self.settings.mpc.suction_margin_bar)
-            self._ref_cache = (flow, self._nu_hat, sp.speeds)
-        return self._ref_cache[2]
+            c = self._ref_cache = (flow, self._nu_hat, sp.speeds)
+        return c[2]
 
     def _steady_target(self, model: Any, disturbance: float, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
         """This cycle's steady target in ``model``'s frame, and the setpoint-unreachable status with hysteresis.

@@ -423,13 +423,13 @@ class WaveKalman:
         self.P = 0.5 * (self.P + self.P.T)
         self.P[np.diag_indices_from(self.P)] += self.Q_diag
 
-    def innovation(self, y: NDArray[np.float64], use: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def innovation(self, y: NDArray[np.float64], use: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         C = self.C[use]
         e = np.asarray(y, dtype=float)[use] - C @ self.z
         S = C @ self.P @ C.T + np.diag(self.R[use])
         return e, S
 
-    def update(self, y: NDArray[np.float64], use: NDArray[np.float64]) -> float:
+    def update(self, y: NDArray[np.float64], use: NDArray[np.bool_]) -> float:
         """Measurement update with the outputs selected by the boolean mask ``use``.
 
         Returns the update of g_d normalised by its standard deviation under

@@ -153,7 +153,7 @@ class TwoStationMpc:
         hu = self.s.control_horizon
         res = solve_qp(data, self.s.solver, self.tolerance)
         applied = np.asarray(applied, dtype=float)
-        if not res.ok:
+        if not res.ok or res.x is None:
             return MpcSolution(False, tuple(applied), np.tile(applied, (hu, 1)), res.status, math.nan, {},
                                res.iterations, res.solve_ms, n_rows=data.G.shape[0])
         du = res.x[: n_u * hu].reshape(hu, n_u)
@@ -184,7 +184,7 @@ def first_move_gains(model: DesignModel, horizon: int, control_horizon: int, out
         P1, q1 = output_cost(pred, output_weight, target_dq, nz)
         P2, q2 = move_cost(nz, move_weight, nz)
         P3, q3 = split_cost(pred, split_weight, target_speeds, g, nz)
-        return np.linalg.solve(P1 + P2 + P3, -(q1 + q2 + q3))[:n_u]
+        return np.asarray(np.linalg.solve(P1 + P2 + P3, -(q1 + q2 + q3))[:n_u], dtype=np.float64)
 
     base = move(0.0, 0.0, n_lin, n_lin, 0.0, n_lin)
     out = {"K_x": -(move(1.0, 0.0, n_lin, n_lin, 0.0, n_lin) - base),

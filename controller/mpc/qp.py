@@ -213,7 +213,7 @@ class RiseLinearisation:
         rise = rho_g_bar * (a0 * n * n - a1 * flow_m3_s * flow_m3_s)
         return cls(n, float(flow_m3_s), rise, 2.0 * rho_g_bar * a0 * n, 2.0 * rho_g_bar * a1 * flow_m3_s)
 
-    def rises(self, speeds_expr: tuple[Array, Array], flow_expr: tuple[Array, Array]) -> list[tuple[Array, Array]]:
+    def rises(self, speeds_expr: tuple[Array, Array], flow_expr: tuple[Array, Array | float]) -> list[tuple[Array, Array]]:
         """Affine expressions (E, e) of each rise from affine expressions of the speeds and the flow.
 
         ``speeds_expr`` is (E_n (..., n_u, k), e_n (..., n_u)), absolute speeds;
@@ -406,4 +406,4 @@ def check_solution(data: QpData, x: Array, tolerance: float) -> str | None:
 def unconstrained_solution(data: QpData) -> Array:
     """Minimiser of the cost alone over the moves (slacks at zero): -P^-1 q, by a linear solve."""
     k = data.n_moves
-    return np.linalg.solve(data.P[:k, :k], -data.q[:k])
+    return np.asarray(np.linalg.solve(data.P[:k, :k], -data.q[:k]), dtype=np.float64)

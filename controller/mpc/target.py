@@ -119,7 +119,7 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     ub = np.concatenate([np.asarray(speed_max, dtype=float) - n_lin, [math.inf], np.full(len(groups), math.inf)])
     data = assemble([(P, q)], cons, lb, ub, n_u + 1, groups, slack_penalty, slack_quadratic)
     res = solve_qp(data, solver, tolerance)
-    if not res.ok:
+    if not res.ok or res.x is None:
         return SteadyTarget(False, res.status, tuple(ref), setpoint_m3_s, 0.0, math.nan, res.solve_ms)
     du = res.x[:n_u]
     q_s = float(K @ du + q_off)

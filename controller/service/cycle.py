@@ -259,7 +259,8 @@ class ControlCycle:
         """An event raised outside a cycle (warm restart, operator write): recorded with the next cycle."""
         self._pending_events.append(event)
 
-    def _alarm(self, key: str, active: bool, message: str, t_s: float, events: list[Event], data=None) -> None:
+    def _alarm(self, key: str, active: bool, message: str, t_s: float | None, events: list[Event],
+               data=None) -> None:
         if active and key not in self._alarms:
             self._alarms[key] = message
             log.warning("alarm: %s", message, extra={"alarm": key, "t_s": t_s})
@@ -494,6 +495,8 @@ class ControlCycle:
     def _publish_dispatch(self, result: CycleResult | None, link_up: bool, events: list[Event]) -> None:
         """The dispatch alarms are judged on every cycle (the last result when this one has none); their
         changes are this cycle's events. Nothing here waits for the dispatch process."""
+        if self.dispatch is None:
+            return
         try:
             self.dispatch.set_plant_link(link_up)
             self.dispatch.publish(result, events)

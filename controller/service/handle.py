@@ -10,6 +10,7 @@ audited with the user.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
@@ -105,7 +106,7 @@ class ControllerHandle:
             raise RequestRefused("BadInvalidState", msg)
         self._audit(user, "command", command, True)
         self._pending_command = (command, user)
-        self._pending.append(lambda t, c=command, u=user: self._apply_command(c, u, t))
+        self._pending.append(functools.partial(self._apply_command, command, user))
 
     def _apply_command(self, command: str, user: str, t_s: float) -> None:
         try:
@@ -148,7 +149,8 @@ class ControllerHandle:
             self._audit(user, f"manual_speed[{station}]", speed, False, msg)
             raise RequestRefused("BadOutOfRange", msg)
         self._audit(user, f"manual_speed[{station}]", speed, True)
-        self._pending.append(lambda t, k=station, v=float(speed): self.core.set_manual_speed(k, v))
+        k, v = station, float(speed)
+        self._pending.append(lambda _t: self.core.set_manual_speed(k, v))
 
     # Called by the cycle -----------------------------------------------------
     def apply_pending(self, t_s: float, cycle_s: float) -> None:

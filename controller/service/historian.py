@@ -61,7 +61,7 @@ from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from controller.service.persist import move_aside
 
@@ -371,6 +371,7 @@ class Historian:
         try:
             cur = db.execute(
                 "INSERT INTO runs(started_wall, pid, io, lockstep, controller, config) VALUES (?,?,?,?,?,?)", row)
+            assert cur.lastrowid is not None  # an INSERT's row
             self.run_id = int(cur.lastrowid)
             if self._notes:
                 db.execute("BEGIN")
@@ -399,7 +400,7 @@ class Historian:
         db = self._connect(check=False)
         try:
             db.execute("INSERT OR IGNORE INTO runs(run_id, started_wall, pid, io, lockstep, controller, config)"
-                       " VALUES (?,?,?,?,?,?,?)", self._run_row)
+                       " VALUES (?,?,?,?,?,?,?)", cast(tuple, self._run_row))
         except BaseException:
             _close_quietly(db)
             raise
@@ -443,6 +444,7 @@ class Historian:
             f"INSERT INTO cycles({', '.join(CYCLE_COLUMNS)}) VALUES ({', '.join('?' * len(CYCLE_COLUMNS))})",
             [_finite(values.get(c)) for c in CYCLE_COLUMNS],
         )
+        assert cur.lastrowid is not None  # an INSERT's row
         cycle_id = int(cur.lastrowid)
         db.executemany(
             "INSERT INTO measurements(cycle_id, tag, value, quality, status, verdict) VALUES (?,?,?,?,?,?)",

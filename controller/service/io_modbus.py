@@ -48,6 +48,7 @@ import socket
 import ssl
 import struct
 from collections.abc import Mapping
+from typing import cast
 
 from pymodbus.client import AsyncModbusTcpClient, AsyncModbusTlsClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
@@ -225,7 +226,7 @@ class ModbusDriver:
         failure: list[BaseException] = []
 
         def watched() -> _LinkWatch:
-            self._watch = _LinkWatch(client.ctx.handle_new_connection())
+            self._watch = _LinkWatch(cast(asyncio.Protocol, client.ctx.handle_new_connection()))
             return self._watch
 
         async def create():
@@ -366,8 +367,8 @@ class ModbusDriver:
                 req = self._client.write_coils(address, bits, device_id=self.unit_id)
             await self._call(req, f"write coils at {address}")
         if step is not None:
-            payload = self.codec.encode_tags("holding_register", {"step_request": regs["step_request"]})
-            for address, words in payload:
+            step_words = self.codec.encode_tags("holding_register", {"step_request": regs["step_request"]})
+            for address, words in step_words:
                 await self._call(self._client.write_registers(address, words, device_id=self.unit_id),
                                  "write the step request", bound)
 

@@ -127,7 +127,7 @@ class OpcuaDriver:
                 status = _STATUS.get(code, "no_reading")
                 good = status == "good" and value is not None and math.isfinite(float(value))
                 out[tag.name] = Reading(float(value) if value is not None else math.nan, good,
-                                        "good" if good else status)  # type: ignore[arg-type]
+                                        "good" if good else status)
             else:
                 if value is None or not ua.StatusCode(code).is_good():
                     raise LinkError("protocol", f"read inputs: {tag.name} has status {ua.StatusCode(code).name}")
@@ -154,7 +154,7 @@ class OpcuaDriver:
                 raise LinkError("refused", f"not sent: {exc}") from None
             vt = variant_type(t)
             py = bool(v) if vt == ua.VariantType.Boolean else float(v) if vt in (
-                ua.VariantType.Float, ua.VariantType.Double) else int(v)  # type: ignore[arg-type]
+                ua.VariantType.Float, ua.VariantType.Double) else int(v)
             nodeids.append(self._nodes[t.name])
             dvs.append(ua.DataValue(ua.Variant(py, vt)))
         bound = max(timeout_s or 0.0, self.timeout_s * 2)

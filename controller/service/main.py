@@ -39,7 +39,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from controller.core import ControlCore
 from controller.modes import Mode
@@ -208,7 +208,7 @@ class ControllerService:
         cfg, core = self.config, self.core
         view = PlantView.from_tags(self.tagio, [s.name for s in self.plant_config.pipeline.stations])
         commands = await self.tagio.read_commands() or {}
-        heartbeat = int(commands.get("heartbeat", 0) or 0)
+        heartbeat = int(cast(float, commands.get("heartbeat", 0)) or 0)
         t0 = view.plant_time_s if cfg.cycle.lockstep else 0.0
         # load_state validates the whole file (a bad one is logged, moved aside and ignored), so every value
         # used below is of the right type, finite and within the plant's limits.

@@ -272,7 +272,7 @@ class TagInterface:
 
     def snapshot(self) -> dict[str, tuple[float | None, str, str]]:
         """Measurement tags as ``{name: (value, quality, status)}`` for the historian."""
-        out = {}
+        out: dict[str, tuple[float | None, str, str]] = {}
         for name in self._measurements:
             tv = self.cache.get(name)
             v = None if tv is None or tv.value is None else float(tv.value)
