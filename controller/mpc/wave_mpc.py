@@ -210,15 +210,7 @@ class WaveMpc(MpcBase):
     def _measurement(self, pv: ProcessValues, y_flow: float | None) -> tuple[Array, Array]:
         """Deviations of the meter [m^3/s] and the pressure channels [bar] from the operating point, and a mask."""
         m = self.model
-        st = self.config.pipeline.stations
-        n1, n2 = (s_.name.lower() for s_ in st)
-        values = {
-            f"{n1}_discharge_pressure_bar": pv.discharge_bar[0],
-            f"{n2}_suction_pressure_bar": pv.suction_bar[1],
-            f"{n2}_discharge_pressure_bar": pv.discharge_bar[1],
-        }
-        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
-            values[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        values = self._measured_pressures(pv)
         y = np.zeros(1 + len(self._channels))
         use = np.zeros(y.size, dtype=bool)
         if y_flow is not None:
