@@ -58,6 +58,11 @@ class OperatingController(Protocol):
 
     name: str
 
+    @property
+    def estimator_fault(self) -> bool:
+        """Whether the controller's own estimator reported a fault on its last cycle (commanding or tracking)."""
+        ...
+
     def step(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> ControlOutput:
         """Propose speeds for this cycle; ``applied`` are the speeds commanded last cycle."""
         ...

@@ -487,8 +487,7 @@ class ControlCore:
             # Healthy means the measurements and the MPC's own estimator: a return while the filter that
             # raised the handover still faults hands back to a filter that cannot yet be trusted, and the
             # MPC hands over again (seed 4 run 35 of the campaign: four handovers after one viscosity jump).
-            est_fault = bool((getattr(self.operating, "last_diagnostics", None) or {}).get("estimator_fault", False))
-            if sick is None and not est_fault:
+            if sick is None and not self.operating.estimator_fault:
                 self._healthy += 1
                 limit = self.settings.modes.auto_return_healthy_cycles
                 if self._restart_pending and self._change_done_t is not None and (

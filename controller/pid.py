@@ -70,6 +70,11 @@ class PidController:
 
     name = "pid"
 
+    @property
+    def estimator_fault(self) -> bool:
+        """The PID has no estimator test of its own."""
+        return False
+
     def __init__(self, split: SplitMap, settings: PidSettings, limits: SpeedLimits, setpoint_m3_s: float):
         self.split = split
         self.settings = settings

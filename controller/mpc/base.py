@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from abc import ABC, abstractmethod
 from typing import Any
 
 import numpy as np
@@ -47,7 +48,7 @@ def ladder_status(rung: int, estimator_fault: bool, unreachable: bool) -> str:
     return "ok"
 
 
-class MpcBase:
+class MpcBase(ABC):
     """The shared machinery of an MPC design; see the module docstring.
 
     A design implements ``_observe`` (estimation, every cycle), ``_plan`` (target and QP, in command),
@@ -98,23 +99,30 @@ class MpcBase:
         self._commanding = False
 
     # ------------------------------------------------------------------ the design's hooks
+    @abstractmethod
     def _observe(self, pv: ProcessValues, setpoint: float, applied, operating: bool) -> Any:
         """Estimation for this cycle; ``operating`` when the MPC is in command."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _plan(self, obs: Any, setpoint: float, applied) -> tuple[Any, SteadyTarget]:
         """The steady target and the QP's solution (with ``ok`` and ``plan``) for this cycle."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _reinitialise(self) -> bool:
         """Start the estimator again after a lasting fault; False when there is nothing to start from yet."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _diagnostics(self, obs: Any, sol: Any, target: SteadyTarget | None, rung: int) -> MpcDiagnostics:
-        raise NotImplementedError
+        """This cycle's report."""
 
+    @abstractmethod
     def _flow_estimate(self) -> float:
-        raise NotImplementedError
+        """The filtered flow at the meter. [m3/s]"""
+
+    @property
+    def estimator_fault(self) -> bool:
+        """Whether the last cycle's report (commanding or tracking) had an estimator fault."""
+        return self.last_report is not None and self.last_report.estimator_fault
 
     @property
     def settling(self) -> bool:
