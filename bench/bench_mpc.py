@@ -4,12 +4,13 @@ Runs the controller in closed loop with the lumped plant from the steady
 point at 0.55 m^3/s, flow noise sigma 0.005 m^3/s, viscosity jump
 4e-6 -> 5.5e-6 m^2/s at a third of the run, and prints percentiles.
 
-    .venv/bin/python bench/bench_mpc.py [--cycles 3600] [--solver clarabel|osqp|daqp]
+    .venv/bin/python bench/bench_mpc.py [--cycles 3600] [--solver daqp|clarabel|osqp]
 
 ``step_ms`` is the wall time of ``AdaptiveMpc.step`` (the plant is outside
 the timing), ``step_cpu_ms`` its thread CPU time (robust against a loaded
-machine: time spent descheduled is not counted); ``qp_ms`` the backend call through qpsolvers (conversion
-included) of the MPC's QP; ``target_ms`` that of the steady-target QP on
+machine: time spent descheduled is not counted); ``qp_ms`` the backend call of the MPC's QP (DAQP: the
+update of its kept workspace and the warm-started solve; Clarabel and OSQP: through qpsolvers, conversion
+included); ``target_ms`` that of the steady-target QP on
 the cycles that need the solver (the closed form serves the others).
 """
 
@@ -31,7 +32,7 @@ from oilline.hydraulics.steady import steady_point_for_flow
 from plant_sim.model import LumpedPlant
 
 
-def run(cycles: int, solver: str, seed: int = 1) -> dict:
+def run(cycles: int, solver: str = "daqp", seed: int = 1) -> dict:
     cfg = PlantConfig()
     line = Line.from_config(cfg)
     st = steady_point_for_flow(line, 0.55, 4e-6)
@@ -71,7 +72,7 @@ def run(cycles: int, solver: str, seed: int = 1) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=3600)
-    ap.add_argument("--solver", default="clarabel", choices=["clarabel", "osqp", "daqp"])
+    ap.add_argument("--solver", default="daqp", choices=["daqp", "clarabel", "osqp"])
     args = ap.parse_args()
     print(json.dumps(run(args.cycles, args.solver), indent=2))
 

@@ -144,13 +144,12 @@ def test_startup_ramp_tracking_then_control():
 def test_failed_qp_lands_on_the_ladder_never_on_the_pumps(monkeypatch):
     """Every solve fails: shifted plan, then hold, then hand-over; speeds always finite and rate-limited."""
     rows, ctl = _run(20)
-    from controller.mpc import mpc as mpc_module
     from controller.mpc.qp import QpResult
 
-    def broken(data, solver, tolerance):
+    def broken(data):
         return QpResult(False, "failed: injected", None, math.nan, -1, 0.1)
 
-    monkeypatch.setattr(mpc_module, "solve_qp", broken)
+    monkeypatch.setattr(ctl.mpc.qp, "solve", broken)
     rows2, _ = _run(8, ctl=ctl, plant=None)
     rungs = [o.diagnostics["fallback_rung"] for *_, o in rows2]
     statuses = [o.status for *_, o in rows2]

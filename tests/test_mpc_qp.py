@@ -10,6 +10,7 @@ from controller.mpc.ladder import FallbackLadder
 from controller.mpc.mpc import TwoStationMpc, first_move_gains
 from controller.mpc.qp import (
     QpData,
+    QpSolver,
     RiseLinearisation,
     check_solution,
     predict,
@@ -182,8 +183,8 @@ def test_target_reachable_has_no_offset_and_the_shortcut_equals_the_qp(line):
     pmap = PressureMap(line, s.pressure_margin_bar, s.suction_margin_bar)
     ref = steady_point_for_flow(line, 0.55, 5e-6).speeds
     lin = RiseLinearisation.at(line, sp.speeds, 0.545)
-    kw = dict(split_weight=1.0, flow_penalty=1e4, slack_penalty=1e5, slack_quadratic=1e-2, solver="clarabel",
-              tolerance=1e-6)
+    kw = dict(split_weight=1.0, flow_penalty=1e4, slack_penalty=1e5, slack_quadratic=1e-2,
+              qp=QpSolver("clarabel", 1e-6))
     fast = steady_target(m, -8e-4, 0.55, ref, lin, pmap, (0.5, 0.5), (1.1, 1.1), {}, **kw)
     qp = steady_target(m, -8e-4, 0.55, ref, lin, pmap, (0.5, 0.5), (1.1, 1.1), {}, shortcut=False, **kw)
     assert fast.status == "analytic" and qp.status == "solved"
@@ -207,8 +208,8 @@ def test_target_unreachable_gives_the_largest_feasible_flow(line):
     for _ in range(6):  # re-linearised at the present point each cycle, as in operation
         lin = RiseLinearisation.at(line, speeds, flow)
         target = steady_target(m, 0.0, 0.72, n, lin, pmap, (0.5, 0.5), (1.1, 1.1), {}, split_weight=1.0,
-                               flow_penalty=1e4, slack_penalty=1e5, slack_quadratic=1e-2, solver="clarabel",
-                               tolerance=1e-6)
+                               flow_penalty=1e4, slack_penalty=1e5, slack_quadratic=1e-2,
+                               qp=QpSolver("clarabel", 1e-6))
         speeds, flow = target.speeds, target.flow_m3_s
     assert target.ok and target.slack_max_bar < 1e-6
     assert target.flow_error_m3_s < -0.02

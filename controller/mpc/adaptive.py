@@ -515,8 +515,8 @@ class AdaptiveMpc(MpcBase):
         lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
         r1, r2 = float(lin.rise_bar[0]), float(lin.rise_bar[1])
         measured = self._measured_pressures(pv)
-        for row in (*self.pmap.station_rows, *self.pmap.node_rows):
-            if row.tag is None or row.tag not in measured or row.tag in pv.bad:
+        for row in self.pmap.measured_rows:
+            if row.tag not in measured or row.tag in pv.bad:
                 continue
             v = measured[row.tag]
             if not math.isfinite(v):

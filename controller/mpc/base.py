@@ -21,7 +21,7 @@ from controller.mpc.design_model import PressureMap
 from controller.mpc.diagnostics import MpcDiagnostics
 from controller.mpc.kalman import InnovationMonitor
 from controller.mpc.ladder import FallbackLadder, LadderStep
-from controller.mpc.qp import RiseLinearisation
+from controller.mpc.qp import QpSolver, RiseLinearisation
 from controller.mpc.settings import AdaptiveMpcSettings
 from controller.mpc.target import SteadyTarget, steady_target
 from controller.safety import SpeedLimits, clamp_speeds
@@ -84,6 +84,8 @@ class MpcBase(ABC):
         """The same as the mapping the core, the historian and the outputs read."""
         self.last_solution: Any = None
         self.last_target: SteadyTarget | None = None
+        self._target_qp = QpSolver(ms.solver, settings.ladder.solution_tolerance)
+        """The steady target's backend, kept across cycles as the dynamic QP's is."""
         self._t_last: float | None = None
         self._speeds_last: tuple[float, ...] | None = None
         self._nu_hat = self._nu_nominal
@@ -249,7 +251,7 @@ class MpcBase(ABC):
         t = steady_target(model, disturbance, setpoint, ref, lin, self.pmap, self._speed_min, self._speed_max,
                           self._bias, split_weight=ms.target_split_weight, flow_penalty=ms.target_flow_penalty,
                           slack_penalty=ms.target_slack_penalty, slack_quadratic=ms.slack_quadratic,
-                          solver=ms.solver, tolerance=self.settings.ladder.solution_tolerance)
+                          qp=self._target_qp)
         if not t.ok:
             prev = self.last_target
             t = prev if prev is not None and prev.ok else SteadyTarget(

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -65,6 +66,12 @@ def ramp_split(a: float, cycle_s: float, time_constant_s: float, hold: Literal["
     return (1.0 - a) - w_new, w_new
 
 
+def _frozen(v: Array) -> Array:
+    # The model's derived arrays are computed once and shared by every caller: nobody may change them.
+    v.flags.writeable = False
+    return v
+
+
 @dataclass(frozen=True)
 class DesignModel:
     """Discrete linear flow model around (Q_lin, n_lin). Flows [m^3/s], speeds relative [-]."""
@@ -85,32 +92,32 @@ class DesignModel:
     hold: Literal["ramp", "zoh"] = "ramp"
     source: Literal["exact", "study"] = "exact"
 
-    @property
+    @cached_property
     def a(self) -> float:
         """exp(-dt / T). [-]"""
         return math.exp(-self.cycle_s / self.time_constant_s)
 
-    @property
+    @cached_property
     def static_gain(self) -> Array:
         """K_k: steady flow change per unit speed of station k, T * input_rate. [m^3/s]"""
-        return self.time_constant_s * np.asarray(self.input_rate_m3_s2)
+        return _frozen(self.time_constant_s * np.asarray(self.input_rate_m3_s2))
 
-    @property
+    @cached_property
     def b_old(self) -> Array:
         w_old, _ = ramp_split(self.a, self.cycle_s, self.time_constant_s, self.hold)
-        return self.static_gain * w_old
+        return _frozen(self.static_gain * w_old)
 
-    @property
+    @cached_property
     def b_new(self) -> Array:
         _, w_new = ramp_split(self.a, self.cycle_s, self.time_constant_s, self.hold)
-        return self.static_gain * w_new
+        return _frozen(self.static_gain * w_new)
 
-    @property
+    @cached_property
     def b(self) -> Array:
         """Per-cycle gain of a held speed change, K (1 - a), per station. [m^3/s]"""
-        return self.static_gain * (1.0 - self.a)
+        return _frozen(self.static_gain * (1.0 - self.a))
 
-    @property
+    @cached_property
     def c(self) -> float:
         """Free drift over one cycle at the linearisation point. [m^3/s]"""
         return self.drift_m3_s2 * self.time_constant_s * (1.0 - self.a)
@@ -299,11 +306,37 @@ class PressureMap:
                                            p_max, float(x[i] / 1e3), tag))
         self.station_rows = tuple(rows)
         self.node_rows = tuple(self._nodes)
+        self.measured_rows = tuple(r for r in (*self.station_rows, *self.node_rows) if r.tag is not None)
+        """The rows a transmitter measures (their bias is corrected from it), in row order."""
         self._node_c = np.array([r.const_bar for r in self._nodes])
         self._node_a = np.array([r.alpha for r in self._nodes])
         self._node_b = np.array([r.beta for r in self._nodes])
         self._node_lo = np.array([r.lower_bar for r in self._nodes])
         self._node_hi = np.array([r.upper_bar for r in self._nodes])
+        # select_rows' tables: the station rows as plain floats (five rows: a loop beats array calls), the
+        # nodes as one matrix for a first look at all of them at once.
+        self._st_table = tuple((r, r.const_bar, r.alpha, r.beta, r.lower_bar, r.upper_bar, abs(r.alpha), abs(r.beta))
+                               for r in rows)
+        # Each finite node limit as one entry of a stacked table: its margin at the centre of the box is
+        # m0 + ma r1 + mb r2 (ma, mb = +-alpha, +-beta), and its smallest margin over the box that less
+        # |alpha| s1 + |beta| s2.
+        lo_ok, hi_ok = np.isfinite(self._node_lo), np.isfinite(self._node_hi)
+        lo_i, hi_i = np.flatnonzero(lo_ok), np.flatnonzero(hi_ok)
+        self._lim_node = np.concatenate([lo_i, hi_i])
+        self._lim_sign = np.concatenate([np.ones(lo_i.size), -np.ones(hi_i.size)])
+        self._lim_value = np.concatenate([self._node_lo[lo_i], self._node_hi[hi_i]])
+        self._lim_side = np.concatenate([np.zeros(lo_i.size, dtype=int), np.ones(hi_i.size, dtype=int)])
+        n_lo = lo_i.size
+        self._lim_n_lo = n_lo
+        sg, nd = self._lim_sign, self._lim_node
+        self._lim_x = np.column_stack([sg * (self._node_c[nd] - self._lim_value), sg * self._node_a[nd],
+                                       sg * self._node_b[nd]]) if nd.size else np.zeros((0, 3))
+        self._lim_x_abs = np.abs(self._lim_x[:, 1:])
+        # Loosened by far more than rounding: the first look may keep a limit the exact test drops, never the
+        # reverse.
+        self._lim_tol = 1e-6 * (1.0 + np.abs(self._lim_value))
+        self._node_reach_a = np.abs(self._node_a)
+        self._node_reach_b = np.abs(self._node_b)
 
     def select_rows(self, r1_bar: float, r2_bar: float, spread_bar) -> list[PressureRow]:
         """The rows that can bind while the rises stay within +-spread of (r1, r2).
@@ -316,27 +349,41 @@ class PressureMap:
         (the minimum of an affine family over a box sits at a corner).
         ``spread_bar`` is a scalar or one value per station. [bar]
         """
-        sp = np.broadcast_to(np.asarray(spread_bar, dtype=float), (2,))
+        if np.ndim(spread_bar) == 0:
+            s1 = s2 = float(spread_bar)
+        else:
+            s1, s2 = float(spread_bar[0]), float(spread_bar[1])
         out = []
-        for r in self.station_rows:
-            reach = abs(r.alpha) * sp[0] + abs(r.beta) * sp[1]
-            v = r.value_bar(r1_bar, r2_bar)
-            if v - r.lower_bar <= reach or r.upper_bar - v <= reach:
-                out.append(r)
-        d1 = np.array([0.0, -1.0, 1.0, 0.0, 0.0, -1.0, -1.0, 1.0, 1.0]) * sp[0]
-        d2 = np.array([0.0, 0.0, 0.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0]) * sp[1]
-        v = (self._node_c[:, None] + self._node_a[:, None] * (r1_bar + d1[None, :])
-             + self._node_b[:, None] * (r2_bar + d2[None, :]))
-        reach = np.abs(self._node_a) * sp[0] + np.abs(self._node_b) * sp[1]
+        for row, c, a, b, lo, hi, ra, rb in self._st_table:
+            v = c + a * r1_bar + b * r2_bar
+            reach = ra * s1 + rb * s2
+            if v - lo <= reach or hi - v <= reach:
+                out.append(row)
+        # A node can bind when its smallest margin over the box (at a corner: the centre's less the reach) is
+        # within the reach. A first look over all node limits at once keeps those near that; the corners are
+        # evaluated exactly for them alone, which chooses what evaluating them for every node would.
+        first = (self._lim_x @ np.array([1.0, r1_bar, r2_bar]) - self._lim_x_abs @ np.array([2.0 * s1, 2.0 * s2])
+                 <= self._lim_tol)
+        near = np.flatnonzero(first)
+        if near.size == 0:
+            return out
+        nd = self._lim_node[near]
+        v = (self._node_c[nd, None] + self._node_a[nd, None] * (r1_bar + _CORNERS_1 * s1)
+             + self._node_b[nd, None] * (r2_bar + _CORNERS_2 * s2))
+        margin = self._lim_sign[near, None] * (v - self._lim_value[near, None])
+        can_bind = margin.min(axis=1) <= self._node_reach_a[nd] * s1 + self._node_reach_b[nd] * s2
+        masked = np.where(can_bind[:, None], margin, np.inf)
+        split = int(np.searchsorted(near, self._lim_n_lo))
         chosen: set[int] = set()
-        for margin, lim in ((v - self._node_lo[:, None], self._node_lo), (self._node_hi[:, None] - v, self._node_hi)):
-            if not np.isfinite(lim).any():
-                continue
-            can_bind = margin.min(axis=1) <= reach
-            if can_bind.any():
-                for idx in np.argmin(np.where(can_bind[:, None], margin, np.inf), axis=0):
-                    chosen.add(int(idx))
+        for part in (slice(0, split), slice(split, None)):
+            if can_bind[part].any():
+                chosen.update(nd[part][np.argmin(masked[part], axis=0)].tolist())
         return out + [self._nodes[i] for i in sorted(chosen)]
+
+
+# The centre and the eight corners of the box of rises, in units of the spread.
+_CORNERS_1 = np.array([0.0, -1.0, 1.0, 0.0, 0.0, -1.0, -1.0, 1.0, 1.0])
+_CORNERS_2 = np.array([0.0, 0.0, 0.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 
 
 def _route_tag(km: float) -> str:

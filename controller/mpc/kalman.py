@@ -81,6 +81,7 @@ class KalmanFilter:
         self.P = np.atleast_2d(np.asarray(P0, dtype=float)).copy()
         if self.P.shape != (n, n):
             raise ValueError("P0 must be n x n")
+        self._eye = np.eye(n)
 
     def set_model(self, A: ArrayLike | None = None, B: ArrayLike | None = None) -> None:
         """Replace A and/or B (after a re-linearisation or an RLS update); x and P are kept."""
@@ -124,15 +125,20 @@ class KalmanFilter:
         The gain solves S K^T = C P (never an explicit inverse), and the
         covariance is the Joseph form (I - K C) P (I - K C)^T + K R K^T.
         """
-        e, S, nis = self.innovation(y)
+        y = np.asarray(y, dtype=float).reshape(self.C.shape[0])
         PCt = self.P @ self.C.T
-        K = np.linalg.solve(S, PCt.T).T  # S symmetric: K = P C^T S^-1
+        e = y - self.C @ self.x
+        S = self.C @ PCt + self.R
+        # One solve for both S^-1 e (the NIS) and S^-1 C P (the gain; S symmetric: K = P C^T S^-1).
+        X = np.linalg.solve(S, np.column_stack([e, PCt.T]))
+        nis = float(e @ X[:, 0])
+        K = X[:, 1:].T
         if gate is not None and not nis <= gate:
             return KalmanUpdate(e, S, nis, K, applied=False)
         self.x = self.x + K @ e
-        IKC = np.eye(self.A.shape[0]) - K @ self.C
-        self.P = IKC @ self.P @ IKC.T + K @ self.R @ K.T
-        self.P = 0.5 * (self.P + self.P.T)
+        IKC = self._eye - K @ self.C
+        P = IKC @ self.P @ IKC.T + K @ self.R @ K.T
+        self.P = 0.5 * (P + P.T)
         return KalmanUpdate(e, S, nis, K, applied=True)
 
 
@@ -284,13 +290,22 @@ class NoiseEstimator:
     @property
     def R(self) -> Array:
         """The variance of each channel for the filter. [unit^2]"""
-        ratio = self.estimate / self.nominal
+        # Channel by channel in floats: a filter has a few channels, and this runs every cycle.
         b = self.dead_band
-        above = ratio - (b - 1.0)
-        below = 1.0 / np.maximum(1.0 / np.maximum(ratio, 1e-300) - (b - 1.0), 1e-300)
-        used = np.where(ratio > b, above, np.where(ratio < 1.0 / b, below, 1.0))
-        used = np.where(self._n >= self.early, used, self._hi)
-        return self.nominal * np.clip(used, self._lo, self._hi)
+        out = np.empty(self.nominal.size)
+        for j, (est, nom, n) in enumerate(zip(self.estimate.tolist(), self.nominal.tolist(), self._n.tolist(), strict=True)):
+            if n < self.early:
+                used = self._hi
+            else:
+                ratio = est / nom
+                if ratio > b:
+                    used = ratio - (b - 1.0)
+                elif ratio < 1.0 / b:
+                    used = 1.0 / max(1.0 / max(ratio, 1e-300) - (b - 1.0), 1e-300)
+                else:
+                    used = 1.0
+            out[j] = nom * min(max(used, self._lo), self._hi)
+        return out
 
     def test_variance(self, confidence: float = 0.95) -> Array:
         """The variance a fault test should judge each channel's innovations against. [unit^2]

@@ -22,9 +22,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.mpc.design_model import DesignModel, PressureMap
+from controller.mpc.condensed import CondensedQp
+from controller.mpc.design_model import DesignModel, PressureMap, PressureRow
 from controller.mpc.qp import (
     QpData,
+    QpSolver,
     RiseLinearisation,
     assemble,
     move_bounds,
@@ -33,7 +35,6 @@ from controller.mpc.qp import (
     predict,
     pressure_rows,
     rate_rows,
-    solve_qp,
     speed_bound_rows,
     split_cost,
 )
@@ -95,18 +96,38 @@ class TwoStationMpc:
         self.pressure_step_bar = float(pressure_step_bar)
         self.tolerance = float(tolerance)
         self.last_data: QpData | None = None
+        self.condensed = CondensedQp(
+            len(speed_min), settings.prediction_horizon, settings.control_horizon,
+            output_weight=settings.output_weight, move_weight=settings.move_weight,
+            split_weight=settings.split_weight, slack_penalty=settings.slack_penalty,
+            slack_quadratic=settings.slack_quadratic, speed_min=speed_min, speed_max=speed_max,
+            rate_per_cycle=rate_per_cycle, pressure_step_bar=pressure_step_bar)
+        self.qp = QpSolver(settings.solver, tolerance)
+        """The backend, kept across cycles (DAQP's workspace and last active set)."""
+
+    def select(self, lin: RiseLinearisation) -> tuple[list[PressureRow], list[PressureRow]]:
+        """The pressure rows that can bind over the control horizon, and the discharge rows among them."""
+        # How far the rises can move over the control horizon (plus the flow's share and some room).
+        spread = lin.gain_bar * self.rate * self.s.control_horizon + lin.flow_slope_bar * 0.05 + 1.0
+        rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
+        return rows, [r for r in rows if r.name.endswith("_discharge")]
 
     def build(self, model: DesignModel, dq0: float, d: float, q_now: float, speeds_now, applied,
               target_dq: float, target_speeds, lin: RiseLinearisation, bias_bar: dict[str, float]) -> QpData:
         """The QP of this cycle (exposed so tests can inspect and perturb it)."""
+        rows, discharge = self.select(lin)
+        return self.condensed.build(model, dq0, d, q_now, speeds_now, applied, target_dq, target_speeds, lin,
+                                    bias_bar, rows, discharge)
+
+    def reference_build(self, model: DesignModel, dq0: float, d: float, q_now: float, speeds_now, applied,
+                        target_dq: float, target_speeds, lin: RiseLinearisation, bias_bar: dict[str, float]) -> QpData:
+        """The same QP composed term by term from ``controller.mpc.qp``'s builders: the specification that
+        ``build`` (the condensed assembly) is tested against."""
         s = self.s
         hp, hu = s.prediction_horizon, s.control_horizon
         n_u = len(model.speeds)
         pred = predict(model, dq0, d, speeds_now, applied, hp, hu)
-        # How far the rises can move over the control horizon (plus the flow's share and some room).
-        spread = lin.gain_bar * self.rate * hu + lin.flow_slope_bar * 0.05 + 1.0
-        rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
-        discharge = [r for r in rows if r.name.endswith("_discharge")]
+        rows, discharge = self.select(lin)
         groups = sorted({r.group for r in rows}) + [f"rate_{r.name}" for r in discharge]
         n_moves = n_u * hu
         nz = n_moves + len(groups)
@@ -151,7 +172,7 @@ class TwoStationMpc:
         self.last_data = data
         n_u = len(model.speeds)
         hu = self.s.control_horizon
-        res = solve_qp(data, self.s.solver, self.tolerance)
+        res = self.qp.solve(data)
         applied = np.asarray(applied, dtype=float)
         if not res.ok or res.x is None:
             return MpcSolution(False, tuple(applied), np.tile(applied, (hu, 1)), res.status, math.nan, {},

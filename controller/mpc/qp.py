@@ -23,6 +23,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
+import daqp
 import numpy as np
 import qpsolvers
 from numpy.typing import NDArray
@@ -46,6 +47,7 @@ __all__ = [
     "QpResult",
     "assemble",
     "solve_qp",
+    "QpSolver",
     "check_solution",
     "unconstrained_solution",
 ]
@@ -310,9 +312,10 @@ class QpResult:
     x: Array | None
     cost: float
     iterations: int
-    """Backend iterations; -1 where qpsolvers does not pass them on (Clarabel, DAQP)."""
+    """Backend iterations (DAQP's active-set changes, OSQP's); -1 where qpsolvers does not pass them on (Clarabel)."""
     solve_ms: float
-    """Wall time of the backend call through qpsolvers, conversion included. [ms]"""
+    """Wall time of the backend call: DAQP's workspace update and solve, or the call through qpsolvers with its
+    conversion. [ms]"""
 
 
 def assemble(cost_terms: list[tuple[Array, Array]], constraints: list[tuple[Array, Array]], lb: Array,
@@ -377,6 +380,82 @@ def solve_qp(data: QpData, solver: str, tolerance: float) -> QpResult:
     return QpResult(True, "solved", x, cost, iterations, solve_ms)
 
 
+# DAQP's bound for "no bound": a limit at or beyond it is not a constraint.
+_DAQP_INF = 1e30
+
+
+class QpSolver:
+    """One QP backend kept from cycle to cycle, for one kind of problem (the dynamic QP, or the target's).
+
+    With ``daqp`` the solver's workspace is set up once per problem shape and
+    updated in place afterwards: the factorisations are reused, and each solve
+    starts from the last cycle's active set (a warm start), which is usually
+    the answer or one swap away from it. The box on z goes in as DAQP's simple
+    bounds, not as rows. A failed warm solve is retried once from a cold
+    start, so a stale active set never costs a cycle's plan. Every other
+    solver goes through qpsolvers, as ``solve_qp`` does: the way to compare
+    backends in studies.
+
+    The answer is checked as ``solve_qp``'s is: whatever the backend says,
+    only a finite solution within the limits counts.
+    """
+
+    def __init__(self, solver: str, tolerance: float):
+        self.solver = solver
+        self.tolerance = float(tolerance)
+        self._model: object | None = None
+        self._shape: tuple[int, int] | None = None
+        self.setups = 0
+        """Workspace set-ups so far: one per change of the problem's shape, plus cold retries."""
+
+    def reset(self) -> None:
+        """Forget the workspace and its active set (the next solve starts cold)."""
+        self._model, self._shape = None, None
+
+    def solve(self, data: QpData) -> QpResult:
+        if self.solver != "daqp":
+            return solve_qp(data, self.solver, self.tolerance)
+        t0 = time.perf_counter()
+        try:
+            x, exitflag, iterations = self._daqp(data)
+        except Exception as exc:  # noqa: BLE001 - any backend error is a failed solve, handled by the ladder
+            self.reset()
+            return QpResult(False, f"exception: {type(exc).__name__}", None, math.nan, -1,
+                            (time.perf_counter() - t0) * 1e3)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        if exitflag < 1 or x is None:
+            self.reset()
+            return QpResult(False, f"failed: daqp exitflag {exitflag}", None, math.nan, iterations, solve_ms)
+        reason = check_solution(data, x, self.tolerance)
+        if reason is not None:
+            self.reset()
+            return QpResult(False, f"check_failed: {reason}", None, math.nan, iterations, solve_ms)
+        cost = float(0.5 * x @ data.P @ x + data.q @ x)
+        return QpResult(True, "solved", x, cost, iterations, solve_ms)
+
+    def _daqp(self, data: QpData) -> tuple[Array | None, int, int]:
+        nz, m = data.q.size, data.G.shape[0]
+        upper = np.concatenate([np.minimum(data.ub, _DAQP_INF), data.h])
+        lower = np.concatenate([np.maximum(data.lb, -_DAQP_INF), np.full(m, -_DAQP_INF)])
+        iterations = 0
+        if self._model is not None and self._shape == (nz, m):
+            model = self._model
+            if model.update(H=data.P, f=data.q, A=data.G, bupper=upper, blower=lower) >= 0:  # type: ignore[attr-defined]
+                x, _, exitflag, info = model.solve()  # type: ignore[attr-defined]
+                iterations = int(info["iterations"])
+                if exitflag >= 1:
+                    return np.asarray(x, dtype=float), exitflag, iterations
+        # A new shape, or a warm solve that failed: set the workspace up from scratch.
+        model = daqp.Model()
+        self.setups += 1
+        if model.setup(data.P, data.q, data.G, upper, lower)[0] < 0:
+            self.reset()
+            return None, -1, iterations
+        x, _, exitflag, info = model.solve()
+        self._model, self._shape = model, (nz, m)
+        return (np.asarray(x, dtype=float) if exitflag >= 1 else None), exitflag, iterations + int(info["iterations"])
+
+
 def _with_box_rows(data: QpData) -> tuple[Array, Array]:
     nz = data.q.size
     eye = np.eye(nz)
@@ -391,14 +470,13 @@ def check_solution(data: QpData, x: Array, tolerance: float) -> str | None:
     """Why x is not an acceptable solution of the QP, or None. Never trust a solver's word alone."""
     if x.shape != data.q.shape:
         return "wrong size"
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         return "not finite"
-    if np.any(x < data.lb - tolerance) or np.any(x > data.ub + tolerance):
+    if (data.lb - x).max(initial=-math.inf) > tolerance or (x - data.ub).max(initial=-math.inf) > tolerance:
         return "bounds"
     if data.G.shape[0]:
         viol = data.G @ x - data.h
-        scale = tolerance * (1.0 + np.abs(data.h))
-        if np.any(viol > scale):
+        if (viol - tolerance * (1.0 + np.abs(data.h))).max() > 0.0:
             return f"constraint residual {float(viol.max()):.3g}"
     return None
 

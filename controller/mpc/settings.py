@@ -147,7 +147,11 @@ class MpcSettings(Frozen):
     slack_quadratic: float = Field(
         1e-2, ge=0.0, description="small quadratic slack weight: keeps the Hessian definite (DAQP) [1/bar^2]"
     )
-    solver: Literal["clarabel", "osqp", "daqp"] = "clarabel"
+    solver: Literal["clarabel", "osqp", "daqp"] = Field(
+        "daqp",
+        description="QP backend: 'daqp' (dense active set, its workspace kept and warm-started from cycle to cycle), "
+        "or 'clarabel' / 'osqp' through qpsolvers (a fresh solve each cycle), for studies",
+    )
     design_model: Literal["exact", "study"] = Field(
         "exact", description="linearisation of (12) ('exact') or the study's formula (19) ('study')"
     )

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.mpc.design_model import DesignModel, PressureMap
-from controller.mpc.qp import RiseLinearisation, assemble, soft_rows, solve_qp
+from controller.mpc.qp import QpSolver, RiseLinearisation, assemble, soft_rows
 
 __all__ = ["SteadyTarget", "steady_target"]
 
@@ -44,7 +44,7 @@ class SteadyTarget:
 def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_speeds, lin: RiseLinearisation,
                   pmap: PressureMap, speed_min, speed_max, bias_bar: dict[str, float], *,
                   split_weight: float, flow_penalty: float, slack_penalty: float, slack_quadratic: float,
-                  solver: str, tolerance: float, shortcut: bool = True) -> SteadyTarget:
+                  qp: QpSolver, shortcut: bool = True) -> SteadyTarget:
     """Solve the target QP (see the module docstring).
 
     Parameters
@@ -59,6 +59,8 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
         Preferred split (the centre of the feasible band from the physics). [-]
     lin : RiseLinearisation
         Station rises linearised at the present point.
+    qp : QpSolver
+        The backend (kept by the caller from cycle to cycle).
     shortcut : bool
         Use the closed form when it meets every limit (same optimum; tests turn it off to compare).
     """
@@ -74,6 +76,27 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     nz = n_u + 1 + len(groups)
     col_t = n_u
     slack_cols = {g: n_u + 1 + j for j, g in enumerate(groups)}
+    # Shortcut: the split closest to the reference on the line K du = q_ref - q_off (a closed form). If it
+    # meets every limit it is the QP's optimum (t = 0 is optimal because the flow penalty is exact), and the
+    # solver is not needed; that is the usual case in operation.
+    W = lin.gain_bar**2
+    du_ref = ref - n_lin
+    resid = q_ref - q_off - K @ du_ref
+    du_a = du_ref + (K / W) * resid / float(K @ (K / W))
+    lo_n = np.asarray(speed_min, dtype=float) - n_lin
+    hi_n = np.asarray(speed_max, dtype=float) - n_lin
+    if shortcut and bool((du_a >= lo_n).all() and (du_a <= hi_n).all()):
+        flow_a = float(K @ du_a)
+        rise_a = (lin.rise_bar + lin.gain_bar * (n_lin + du_a - lin.speeds)
+                  - lin.flow_slope_bar * (model.flow_m3_s + q_off + flow_a - lin.flow_m3_s))
+        value = np.array([r.const_bar + bias_bar.get(r.name, 0.0) + r.alpha * rise_a[0] + r.beta * rise_a[1]
+                          for r in rows])
+        lower = np.array([r.lower_bar for r in rows])
+        upper = np.array([r.upper_bar for r in rows])
+        off = flow_a - (q_ref - q_off)  # the flow rows' residual with t = 0: zero up to rounding
+        if abs(off) <= 1e-9 and bool((value - upper <= 1e-9).all()) and bool((lower - value <= 1e-9).all()):
+            return SteadyTarget(True, "analytic", tuple(float(v) for v in n_lin + du_a),
+                                model.flow_m3_s + float(K @ du_a + q_off), 0.0, 0.0, 0.0)
     # Flow error rows: +-(K du + q_off - q_ref) <= t.
     G_f = np.zeros((2, nz))
     G_f[0, :n_u], G_f[0, col_t] = K, -1.0
@@ -93,20 +116,6 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
         lo = np.array([r.lower_bar for r in sel])
         hi = np.array([r.upper_bar for r in sel])
         cons.append(soft_rows(E, e, lo, hi, slack_cols[g], nz))
-    # Shortcut: the split closest to the reference on the line K du = q_ref - q_off (a closed form). If it
-    # meets every limit it is the QP's optimum (t = 0 is optimal because the flow penalty is exact), and the
-    # solver is not needed; that is the usual case in operation.
-    W = lin.gain_bar**2
-    du_ref = ref - n_lin
-    resid = q_ref - q_off - K @ du_ref
-    du_a = du_ref + (K / W) * resid / float(K @ (K / W))
-    z_a = np.concatenate([du_a, [0.0], np.zeros(len(groups))])
-    lo_n = np.asarray(speed_min, dtype=float) - n_lin
-    hi_n = np.asarray(speed_max, dtype=float) - n_lin
-    inside = bool(np.all(du_a >= lo_n) and np.all(du_a <= hi_n))
-    if shortcut and inside and all(bool(np.all(G @ z_a <= h + 1e-9)) for G, h in cons):
-        return SteadyTarget(True, "analytic", tuple(float(v) for v in n_lin + du_a),
-                            model.flow_m3_s + float(K @ du_a + q_off), 0.0, 0.0, 0.0)
     # Cost: split term in squared bar of rise, exact penalty on the flow error and the slacks.
     P = np.zeros((nz, nz))
     q = np.zeros(nz)
@@ -118,7 +127,7 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     lb = np.concatenate([np.asarray(speed_min, dtype=float) - n_lin, [0.0], np.zeros(len(groups))])
     ub = np.concatenate([np.asarray(speed_max, dtype=float) - n_lin, [math.inf], np.full(len(groups), math.inf)])
     data = assemble([(P, q)], cons, lb, ub, n_u + 1, groups, slack_penalty, slack_quadratic)
-    res = solve_qp(data, solver, tolerance)
+    res = qp.solve(data)
     if not res.ok or res.x is None:
         return SteadyTarget(False, res.status, tuple(ref), setpoint_m3_s, 0.0, math.nan, res.solve_ms)
     du = res.x[:n_u]

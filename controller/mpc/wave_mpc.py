@@ -52,13 +52,13 @@ from controller.mpc.diagnostics import MpcDiagnostics, TargetReport
 from controller.mpc.kalman import WaveKalman
 from controller.mpc.qp import (
     Prediction,
+    QpSolver,
     RiseLinearisation,
     assemble,
     move_bounds,
     move_cost,
     output_cost,
     soft_rows,
-    solve_qp,
     speed_bound_rows,
     split_cost,
 )
@@ -127,6 +127,7 @@ class WaveMpc(MpcBase):
         self._relin = ""
         self._y_filtered: float | None = None
         self._y_count = 0
+        self._qp = QpSolver(settings.mpc.solver, settings.ladder.solution_tolerance)
         self._gated = np.zeros(0, dtype=int)
 
     # ------------------------------------------------------------------ the base's hooks
@@ -440,7 +441,7 @@ class WaveMpc(MpcBase):
         lim = self.settings.mpc.pressure_bias_max_bar
         measured = self._measured_pressures(pv)
         p_now = self._node_pressures_now()
-        rows = [r for r in (*self.pmap.station_rows, *self.pmap.node_rows) if r.tag in measured]
+        rows = [r for r in self.pmap.measured_rows if r.tag in measured]
         for wr in self._wave_rows(rows):
             r = wr.row
             v = measured[r.tag]
@@ -555,7 +556,7 @@ class WaveMpc(MpcBase):
         lb = np.concatenate([lb_u, np.zeros(len(groups))])
         ub = np.concatenate([ub_u, np.full(len(groups), math.inf)])
         data = assemble(costs, cons, lb, ub, n_moves, groups, ms.slack_penalty, ms.slack_quadratic)
-        res = solve_qp(data, ms.solver, self.settings.ladder.solution_tolerance)
+        res = self._qp.solve(data)
         if not res.ok:
             return WaveSolution(False, tuple(applied), np.tile(applied, (hu, 1)), res.status, {}, res.solve_ms,
                                 data.G.shape[0], np.zeros(0))
