@@ -13,8 +13,10 @@ project's QP holds at the operating point (discharges, NPS-2 suction, dP,
 the line nodes near a limit) as soft constraints with the same exact
 penalty. do-mpc states it as it is meant to be used: the rises stay
 nonlinear (IPOPT handles them), the moves are free over the whole horizon
-(do-mpc has no control horizon), and its discrete model is the design model
-of the first cycle.
+(do-mpc has no control horizon), and its discrete model is the project's
+design model, rebuilt (outside the timing) whenever the project's frame
+moves (start, setpoint, viscosity); the RLS's cycle-by-cycle pole is not
+passed on.
 
 Each cycle, in one process and alternately: the project's
 ``AdaptiveMpc.step`` (Kalman filter, RLS, steady target, QP, ladder, clamp:
@@ -128,7 +130,8 @@ def run(cycles: int, solver: str, seed: int = 1) -> dict:
     rng = np.random.default_rng(seed)
     applied, out = st.speeds, plant.outputs
     ours_ms, theirs_ms, move_gap = [], [], []
-    dompc = None
+    dompc = dompc_frame = None
+    rebuilds = 0
     for k in range(cycles):
         if k == cycles // 3:
             plant.set_viscosity(5.5e-6)
@@ -140,8 +143,12 @@ def run(cycles: int, solver: str, seed: int = 1) -> dict:
         o = ctl.step(pv, setpoint, applied)
         t1 = time.perf_counter()
         if ctl.last_solution is not None and ctl.last_solution.ok:
-            if dompc is None:
-                dompc = _dompc_controller(ctl, line)
+            frame = (ctl.model.flow_m3_s, ctl.model.speeds)
+            if dompc is None or frame != dompc_frame:
+                # A new linearisation frame (start, setpoint, viscosity): do-mpc gets the new design model,
+                # as the project's QP does; its set-up is outside the timing.
+                dompc, dompc_frame = _dompc_controller(ctl, line), frame
+                rebuilds += 1
                 mpc, state, n_rows = dompc
                 frame_q = ctl.model.flow_m3_s
                 mpc.x0 = np.r_[ctl.kf.x[0], ctl.kf.x[1], applied]
@@ -167,6 +174,7 @@ def run(cycles: int, solver: str, seed: int = 1) -> dict:
     return {
         "machine": f"{platform.processor() or platform.machine()}, python {platform.python_version()}",
         "cycles_compared": len(ours_ms), "solver": solver, "pressure_rows_in_do_mpc": n_rows if dompc else 0,
+        "do_mpc_rebuilds": rebuilds,
         "project_whole_cycle_ms": pct(ours_ms), "do_mpc_make_step_ms": pct(theirs_ms),
         "ratio_of_medians": float(np.median(theirs_ms) / np.median(ours_ms)),
         "first_move_difference": {"p50": float(np.median(move_gap)), "max": float(np.max(move_gap))},

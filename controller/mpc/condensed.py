@@ -49,9 +49,9 @@ class _RowSet:
     Every such row is s (P_r(t1) - f P_r(t0)) against a limit: a pressure row (f = 0) is one row's
     pressure at one instant t1 against its upper (s = +1) or lower (s = -1) limit; a rate row (f = 1)
     is a discharge row's change from t0 = t1 - 1 to t1 against +-the allowed step. With the rises
-    r_j(t) = E_j(t) dU + e_j(t), P_r = const_r + alpha_r r_1 + beta_r r_2, so the moves' part of a row
-    is s (alpha_r (E_1(t1) - f E_1(t0)) + beta_r (...)) and its right-hand side
-    s-signed limit minus the constant part.
+    r_j(t) = E_j(t) dU + e_j(t), P_r = const_r + sum_j c_rj r_j, so the moves' part of a row is
+    s sum_j c_rj (E_j(t1) - f E_j(t0)) and its right-hand side the s-signed limit less the constant
+    part. Nothing here assumes two stations: c_r is the row's coefficient vector.
     """
 
     names: tuple[str, ...]
@@ -69,12 +69,10 @@ class _RowSet:
     t1: IntArray
     t0: IntArray
     """Instants (0..H_p) of each row; t0 = 0 for a pressure row, where E_j(0) = 0 and f = 0."""
-    sa: Array
-    sb: Array
-    """s alpha_r and s beta_r of each row."""
-    m1: Array
-    m2: Array
-    """s alpha_r (M_1(t1) - M_1(t0)) and the same for station 2, (rows, n_moves): the speeds' part."""
+    coef: Array
+    """s c_rj: each row's signed coefficient of each station's rise, (rows, stations)."""
+    m: Array
+    """s c_rj (M_j(t1) - M_j(t0)), (stations, rows, n_moves): the speeds' part, one slice per station."""
     rate: Array
     """f of each row (1.0 for a rate row)."""
     rhs: Array
@@ -185,8 +183,7 @@ class CondensedQp:
         t1 = np.array([e[0] for e in table], dtype=np.intp)
         t0 = np.array([e[1] for e in table], dtype=np.intp)
         sign = np.array([e[2] for e in table])
-        alpha = np.array([e[3].alpha for e in table])
-        beta = np.array([e[3].beta for e in table])
+        coef = sign[:, None] * np.array([e[3].coefficients for e in table]).reshape(len(table), self.n_u)
         is_rate = np.array([e[5] < 0 for e in table])
         p_t = np.zeros((nz, nz))
         q_t = np.zeros(nz)
@@ -198,9 +195,8 @@ class CondensedQp:
             lb=np.concatenate([self._move_lb, np.zeros(len(groups))]),
             ub=np.concatenate([self._move_ub, np.full(len(groups), math.inf)]),
             n_speed=n_speed, t1=t1, t0=t0,
-            sa=sign * alpha, sb=sign * beta,
-            m1=(sign * alpha)[:, None] * (self.M[t1, 0, :] - self.M[t0, 0, :]),
-            m2=(sign * beta)[:, None] * (self.M[t1, 1, :] - self.M[t0, 1, :]),
+            coef=coef,
+            m=coef.T[:, :, None] * (self.M[t1] - self.M[t0]).transpose(1, 0, 2),
             rate=is_rate.astype(float), rhs=np.array([e[6] for e in table]),
             bias_sign=np.where(is_rate, 0.0, -sign),
             bias_row=np.array([max(e[5], 0) for e in table], dtype=np.intp),
@@ -256,15 +252,12 @@ class CondensedQp:
         flow_ext = np.concatenate([[q_now - lin.flow_m3_s], model.flow_m3_s + q_free - lin.flow_m3_s])
         rise_app = r0 + g * (app - n0)
         rise_now = r0 + g * (pred.S_free[0] - n0)
-        rise1 = np.full(self.hp + 1, rise_app[0]) - h_flow[0] * flow_ext
-        rise2 = np.full(self.hp + 1, rise_app[1]) - h_flow[1] * flow_ext
-        rise1[0] += rise_now[0] - rise_app[0]
-        rise2[0] += rise_now[1] - rise_app[1]
-        t1, t0, f = rs.t1, rs.t0, rs.rate
-        w = h_flow[0] * rs.sa + h_flow[1] * rs.sb
+        rise = rise_app[:, None] - h_flow[:, None] * flow_ext  # (stations, instants 0..H_p)
+        rise[:, 0] += rise_now - rise_app
+        t1, t0 = rs.t1, rs.t0
         G = rs.g_template.copy()
-        G[rs.n_speed:, :k] = g[0] * rs.m1 + g[1] * rs.m2 - w[:, None] * (phi_ext[t1] - phi_ext[t0])
-        rhs = (rs.rhs - rs.sa * (rise1[t1] - f * rise1[t0]) - rs.sb * (rise2[t1] - f * rise2[t0]))
+        G[rs.n_speed:, :k] = np.tensordot(g, rs.m, axes=1) - (rs.coef @ h_flow)[:, None] * (phi_ext[t1] - phi_ext[t0])
+        rhs = rs.rhs - ((rise[:, t1] - rs.rate * rise[:, t0]) * rs.coef.T).sum(axis=0)
         if bias_bar:
             bias = np.array([bias_bar.get(n, 0.0) for n in rs.names])
             rhs = rhs + rs.bias_sign * bias[rs.bias_row]

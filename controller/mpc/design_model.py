@@ -243,6 +243,11 @@ class PressureRow:
     def value_bar(self, r1_bar: float, r2_bar: float) -> float:
         return self.const_bar + self.alpha * r1_bar + self.beta * r2_bar
 
+    @property
+    def coefficients(self) -> tuple[float, ...]:
+        """The row's coefficient of each station's rise, in station order. [-]"""
+        return (self.alpha, self.beta)
+
 
 class PressureMap:
     """Affine map from the two station rises to every limited pressure of the line (2 stations).
