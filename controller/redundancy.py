@@ -81,6 +81,14 @@ class _Row:
     """Stations whose rise is added (those upstream of the transmitter)."""
 
 
+@dataclass(frozen=True)
+class _Selection:
+    upstream: NDArray
+    linear: NDArray
+    flow: NDArray
+    static: NDArray
+
+
 class LineObservationModel:
     """The transmitters of a line as functions of theta = [Q, P_in, G_0 .. G_{N-1}]."""
 
@@ -149,16 +157,21 @@ class LineObservationModel:
 
     def predict(self, theta: NDArray, speeds, running, rows: Sequence[int] | None = None) -> tuple[NDArray, NDArray]:
         """Predicted values of the given rows and their Jacobian with respect to theta."""
+        return self.predict_selection(theta, speeds, running, self.selection(rows))
+
+    def selection(self, rows: Sequence[int] | None = None) -> _Selection:
+        """The model's tables cut to some rows, for predictions of those rows again and again (a fit)."""
         sel = slice(None) if rows is None else np.asarray(rows, dtype=int)
+        return _Selection(self._upstream[sel], self._linear[sel], self._is_flow[sel], self._static[sel])
+
+    def predict_selection(self, theta: NDArray, speeds, running, sel: _Selection) -> tuple[NDArray, NDArray]:
+        """``predict`` for the rows of a ``selection``."""
         q = float(theta[0])
         rise, d_rise = self.rises_bar(q, speeds, running)
-        upstream = self._upstream[sel]
-        linear = self._linear[sel]
-        flow = self._is_flow[sel]
-        y = np.where(flow, q, linear @ theta[1:] + self._static[sel] + upstream @ rise)
+        y = np.where(sel.flow, q, sel.linear @ theta[1:] + sel.static + sel.upstream @ rise)
         jac = np.empty((len(y), self.n_unknowns))
-        jac[:, 0] = np.where(flow, 1.0, upstream @ d_rise)
-        jac[:, 1:] = linear
+        jac[:, 0] = np.where(sel.flow, 1.0, sel.upstream @ d_rise)
+        jac[:, 1:] = sel.linear
         return y, jac
 
     def profile_map(self, x_km: NDArray) -> ProfileMap:
@@ -287,6 +300,9 @@ class Reconciler:
             prior[j + 1, 3 + j] = 1.0
             prior_sigma[j + 1] = s.gradient_continuity_sigma_bar_km
         self._prior, self._prior_y, self._prior_sigma = prior, prior_y, prior_sigma
+        # The priors' constant parts of the normal equations, the same every iteration of every cycle.
+        self._prior_w = 1.0 / prior_sigma**2
+        self._prior_info = prior.T @ (prior * self._prior_w[:, None])
 
     @property
     def tags(self) -> list[str]:
@@ -320,11 +336,12 @@ class Reconciler:
         theta = theta0.copy()
         info = np.eye(self.model.n_unknowns)
         jac = np.zeros((len(all_rows), self.model.n_unknowns))
+        sel = self.model.selection(all_rows)
+        w = 1.0 / sig**2
+        wp = self._prior_w
         for _ in range(3):
-            pred, jac = self.model.predict(theta, speeds, running, all_rows)
-            w = 1.0 / sig**2
-            wp = 1.0 / self._prior_sigma**2
-            info = jac.T @ (jac * w[:, None]) + self._prior.T @ (self._prior * wp[:, None])
+            pred, jac = self.model.predict_selection(theta, speeds, running, sel)
+            info = jac.T @ (jac * w[:, None]) + self._prior_info
             grad = jac.T @ (w * (obs - pred)) + self._prior.T @ (wp * (self._prior_y - self._prior @ theta))
             try:
                 step = np.linalg.solve(info, grad)

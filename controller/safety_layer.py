@@ -372,12 +372,16 @@ class SafetyLayer:
         return float(np.sum(np.maximum(rows.g - bounds, 0.0)))
 
     def _decide(self, prop, boxed, prev, lo, hi, state: _State) -> SafetyDecision:
-        rows_prev = self._rows(np.clip(prev, lo, hi), state)
-        # A limit already broken may not get worse; one that holds must keep holding.
-        bounds = np.maximum(rows_prev.g, 0.0)
         rows = self._rows(boxed, state)
         best, best_rows = boxed, rows
-        if self._merit(rows, bounds) > _TOLERANCE_BAR:
+        # With every row of the proposal within its limit the merit is zero whatever the bounds: the held
+        # speeds' rows (the usual half of this layer's work) are needed only when one is not.
+        violated = not float(np.max(rows.g, initial=-math.inf)) <= 0.0  # NaN counts as violated
+        if violated:
+            rows_prev = self._rows(np.clip(prev, lo, hi), state)
+            # A limit already broken may not get worse; one that holds must keep holding.
+            bounds = np.maximum(rows_prev.g, 0.0)
+        if violated and self._merit(rows, bounds) > _TOLERANCE_BAR:
             # The nearest speeds that meet the limits; if no pass gets there, the least excess found
             # (the speeds held where they are are one of the candidates).
             held = np.clip(prev, lo, hi)
