@@ -118,12 +118,27 @@ class AdaptiveMpc(MpcBase):
         self._nu_known = False
         """Whether the viscosity estimate is the oil's (seeded from the balance, restored, or given up on)."""
 
+    # ------------------------------------------------------------------ the filter and model in use
+    @property
+    def _design(self) -> DesignModel:
+        """The design model in use; only asked for once the first observation has built it."""
+        if self.model is None:
+            raise RuntimeError("the MPC has no design model before its first observation")
+        return self.model
+
+    @property
+    def _filter(self) -> KalmanFilter:
+        """The Kalman filter in use; only asked for once the first observation has started it."""
+        if self.kf is None:
+            raise RuntimeError("the MPC has no Kalman filter before its first observation")
+        return self.kf
+
     # ------------------------------------------------------------------ the base's hooks
     def _plan(self, obs: _Observation, setpoint: float, applied) -> tuple[MpcSolution, SteadyTarget]:
         lin = RiseLinearisation.at(self.line, obs.speeds, self._flow_estimate())
         target = self._target(setpoint, lin)
-        m = self.model
-        sol = self.mpc.solve(m, float(self.kf.x[0]), float(self.kf.x[1]), self._flow_estimate(), obs.speeds,
+        m = self._design
+        sol = self.mpc.solve(m, float(self._filter.x[0]), float(self._filter.x[1]), self._flow_estimate(), obs.speeds,
                              applied, target.flow_m3_s - m.flow_m3_s, target.speeds, lin, self._bias)
         return sol, target
 
@@ -136,7 +151,7 @@ class AdaptiveMpc(MpcBase):
         if self.model is None:
             return False
         q = self._flow_estimate()
-        self._new_filter(self.model, q - self.model.flow_m3_s)
+        self._new_filter(self.model, q - self._design.flow_m3_s)
         self._nu_hat = self._nu_lin
         if self.rls is not None:
             self.rls.roll_back()
@@ -177,8 +192,8 @@ class AdaptiveMpc(MpcBase):
             "version": self.STATE_VERSION,
             "viscosity_estimate_m2_s": float(self._nu_hat),
             "frame_setpoint_m3_s": self._frame_setpoint,
-            "disturbance_m3_s": float(self.kf.x[1]),
-            "disturbance_variance": float(self.kf.P[1, 1]),
+            "disturbance_m3_s": float(self._filter.x[1]),
+            "disturbance_variance": float(self._filter.P[1, 1]),
             "a_hat": float(self.rls.theta[0]) if self.rls is not None else None,
         }
 
@@ -202,20 +217,22 @@ class AdaptiveMpc(MpcBase):
     def _apply_restored(self, setpoint: float) -> None:
         """Once the operating frame of the saved setpoint is in place, put the saved disturbance back."""
         st, self._restored = self._restored, None
+        if st is None:
+            return
         frame = st.get("frame_setpoint_m3_s")
         if frame is None or abs(float(frame) - setpoint) > 1e-9 or self.kf is None:
             return  # another frame: the saved disturbance does not mean the same there
-        self.kf.x = np.array([float(self.kf.x[0]), float(st["disturbance_m3_s"])])
-        P = self.kf.P.copy()
+        self._filter.x = np.array([float(self._filter.x[0]), float(st["disturbance_m3_s"])])
+        P = self._filter.P.copy()
         P[1, 1] = float(st["disturbance_variance"])
         P[0, 1] = P[1, 0] = 0.0
-        self.kf.P = P
+        self._filter.P = P
         a_hat = st.get("a_hat")
         if a_hat is not None and self.rls is not None and math.isfinite(float(a_hat)):
             self.rls.reset([float(a_hat)])
 
     def _flow_estimate(self) -> float:
-        return float(self.model.flow_m3_s + self.kf.x[0])
+        return float(self._design.flow_m3_s + self._filter.x[0])
 
     def _linearise(self, flow: float, speeds, nu: float, steady: bool) -> DesignModel:
         ms = self.settings.mpc
@@ -251,7 +268,7 @@ class AdaptiveMpc(MpcBase):
             self.model = model
             return
         n = np.asarray(speeds_now, dtype=float)
-        q_hat = old.flow_m3_s + float(self.kf.x[0])
+        q_hat = old.flow_m3_s + float(self._filter.x[0])
 
         def pred(m: DesignModel, dq: float) -> float:
             return m.flow_m3_s + m.predict(dq, n, n, 0.0)
@@ -263,16 +280,16 @@ class AdaptiveMpc(MpcBase):
         slope = old.a - model.a
         T = np.array([[1.0, 0.0], [slope, 1.0]])
         offset = np.array([off_q, base - slope * dq0])
-        d_before = float(self.kf.x[1])
-        self.kf.transform(T, offset)
+        d_before = float(self._filter.x[1])
+        self._filter.transform(T, offset)
         if carry_report:
-            self._d_report_offset += d_before - float(self.kf.x[1])
+            self._d_report_offset += d_before - float(self._filter.x[1])
         self.model = model
-        self.kf.set_model(A=np.array([[model.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(model))
+        self._filter.set_model(A=np.array([[model.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(model))
         self._posterior_last = None  # the RLS regression needs one cycle in the same frame
         self._cycles_since_relin = 0
         self._settled = 0
-        self._detectable = offset_free_detectable(self.kf.A, self.kf.C, 1) and 0.0 < model.a < 1.0
+        self._detectable = offset_free_detectable(self._filter.A, self._filter.C, 1) and 0.0 < model.a < 1.0
 
     def _reset_rls(self, model: DesignModel) -> None:
         rs = self.settings.rls
@@ -292,8 +309,8 @@ class AdaptiveMpc(MpcBase):
         q, n = self._operating_point(setpoint, nu)
         model = self._linearise(q, n, nu, steady=True)
         t_phys = model.time_constant_s
-        if self.model is not None and self.model.is_operating_point and math.isfinite(self._t_phys):
-            model = model.with_a(math.exp(-self.cycle_s / (t_phys * self.model.time_constant_s / self._t_phys)))
+        if self.model is not None and self._design.is_operating_point and math.isfinite(self._t_phys):
+            model = model.with_a(math.exp(-self.cycle_s / (t_phys * self._design.time_constant_s / self._t_phys)))
         self._t_phys = t_phys
         return model
 
@@ -309,7 +326,7 @@ class AdaptiveMpc(MpcBase):
             if self._init_flow is not None:
                 q0, self._init_flow = float(self._init_flow), None
             self.model = self._linearise(max(q0, 1e-3), speeds, self._nu_hat, steady=False)
-            self._new_filter(self.model, q0 - self.model.flow_m3_s)
+            self._new_filter(self.model, q0 - self._design.flow_m3_s)
             self._t_last, self._speeds_last = pv.t_s, speeds
             # A cold start on a running line takes the oil from its first steady samples (the settling hold's);
             # a start from rest learns it by the low-pass (the start-up's speeds ramp).
@@ -322,12 +339,12 @@ class AdaptiveMpc(MpcBase):
         want_operating = operating or near
         # Frame choice: the operating point, or the present point (start-up).
         if want_operating:
-            if not self.model.is_operating_point:
+            if not self._design.is_operating_point:
                 self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), self._speeds_last, False)
                 self._d_report_offset = 0.0
                 self._frame_setpoint = setpoint
                 self._nu_lin = self._nu_hat
-                self._reset_rls(self.model)
+                self._reset_rls(self._design)
                 relin = "operating_point"
                 if self._restored is not None:
                     self._apply_restored(setpoint)
@@ -335,45 +352,45 @@ class AdaptiveMpc(MpcBase):
                 self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), self._speeds_last, True)
                 self._frame_setpoint = setpoint
                 self._nu_lin = self._nu_hat
-                self._reset_rls(self.model)
+                self._reset_rls(self._design)
                 relin = "setpoint"
         else:
             q_hat = max(self._flow_estimate(), 1e-3)
             if q_hat < 0.01:
                 # The column stands (check valves): nothing to filter, start from the meter.
                 self.model = self._linearise(0.01, self._speeds_last, self._nu_hat, steady=False)
-                self._new_filter(self.model, (y if flow_ok else 0.0) - self.model.flow_m3_s)
+                self._new_filter(self.model, (y if flow_ok else 0.0) - self._design.flow_m3_s)
                 cycles = 0
             else:
                 local = self._linearise(q_hat, self._speeds_last, self._nu_hat, steady=False)
-                d = float(self.kf.x[1])
-                self.kf.x = np.array([q_hat - local.flow_m3_s, d])
+                d = float(self._filter.x[1])
+                self._filter.x = np.array([q_hat - local.flow_m3_s, d])
                 self.model = local
-                self.kf.set_model(A=np.array([[local.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(local))
+                self._filter.set_model(A=np.array([[local.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(local))
             self._frame_setpoint = None
             self._posterior_last = None
             relin = relin or "local"
         self._settled += 1
         # Time update over the cycles since the last observation (speeds interpolated over a gap).
-        m = self.model
+        m = self._design
         n_lin = np.asarray(m.speeds)
         s0 = np.asarray(self._speeds_last, dtype=float)
         s1 = np.asarray(speeds, dtype=float)
         for j in range(cycles):
             a_ = s0 + (s1 - s0) * j / cycles
             b_ = s0 + (s1 - s0) * (j + 1) / cycles
-            self.kf.predict(np.concatenate([a_ - n_lin, b_ - n_lin, [1.0]]))
+            self._filter.predict(np.concatenate([a_ - n_lin, b_ - n_lin, [1.0]]))
         # Measurement update, gated; the NIS goes to the monitor either way.
         kf_updated, nis, outlier = False, math.nan, False
         if flow_ok and cycles > 0:
-            upd = self.kf.update([y - m.flow_m3_s], gate=ks.outlier_gate)
+            upd = self._filter.update([y - m.flow_m3_s], gate=ks.outlier_gate)
             nis, kf_updated, outlier = upd.nis, upd.applied, not upd.applied
             self._updates += int(upd.applied)
             # The fault test judges the innovation against the noise the meter really has (the estimate, the
             # datasheet's at least: a quieter meter does not make the test touchier than it was tuned); the
             # filter itself keeps the estimate's dead band, so its gain does not follow every wobble.
             r_test = float(self.noise.test_variance()[0])
-            s_est = float(upd.innovation_cov[0, 0]) - float(self.kf.R[0, 0]) + r_test
+            s_est = float(upd.innovation_cov[0, 0]) - float(self._filter.R[0, 0]) + r_test
             self.monitor.push(float(upd.innovation[0]) ** 2 / s_est if s_est > 0.0 else upd.nis)
             if upd.applied:
                 self._jump_test(float(upd.innovation[0]) / math.sqrt(float(upd.innovation_cov[0, 0])))
@@ -400,18 +417,18 @@ class AdaptiveMpc(MpcBase):
                 if res.updated:
                     new = m.with_a(float(res.theta[0]))
                     self.model = new
-                    self.kf.set_model(A=np.array([[new.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(new))
-                    self._detectable = offset_free_detectable(self.kf.A, self.kf.C, 1) and 0.0 < new.a < 1.0
-        self._posterior_last = self.kf.x.copy() if (kf_updated and self.model.is_operating_point) else None
-        self._posterior_var_last = float(self.kf.P[0, 0])
+                    self._filter.set_model(A=np.array([[new.a, 1.0], [0.0, 1.0]]), B=self._kf_input_matrix(new))
+                    self._detectable = offset_free_detectable(self._filter.A, self._filter.C, 1) and 0.0 < new.a < 1.0
+        self._posterior_last = self._filter.x.copy() if (kf_updated and self._design.is_operating_point) else None
+        self._posterior_var_last = float(self._filter.P[0, 0])
         # Viscosity estimate from the steady flow the model expects at these speeds, and re-linearisation.
-        seeded = (self.model.is_operating_point and self._seed is not None and kf_updated
+        seeded = (self._design.is_operating_point and self._seed is not None and kf_updated
                   and not self.monitor.fault and self._seed_viscosity(pv.t_s, y, speeds, setpoint))
         if seeded:
             relin = "viscosity_seed"
-        elif self.model.is_operating_point:
-            m = self.model
-            q_ss = m.flow_m3_s + (m.b @ (s1 - np.asarray(m.speeds)) + float(self.kf.x[1]) + m.c) / (1.0 - m.a)
+        elif self._design.is_operating_point:
+            m = self._design
+            q_ss = m.flow_m3_s + (m.b @ (s1 - np.asarray(m.speeds)) + float(self._filter.x[1]) + m.c) / (1.0 - m.a)
             nu = viscosity_from_balance(self.line, q_ss, speeds)
             if nu is not None and kf_updated:
                 # Low-pass: the balance turns the disturbance estimate's noise into viscosity noise (a
@@ -423,7 +440,7 @@ class AdaptiveMpc(MpcBase):
             if moved and self._cycles_since_relin > 5 and not self.monitor.fault:
                 self._set_model(self._operating_model(setpoint, self._nu_hat, speeds), speeds, True)
                 self._nu_lin = self._nu_hat
-                self._reset_rls(self.model)
+                self._reset_rls(self._design)
                 relin = "viscosity"
         self._update_bias(pv, speeds)
         self._t_last, self._speeds_last = pv.t_s, speeds
@@ -439,6 +456,8 @@ class AdaptiveMpc(MpcBase):
         """A cold start's first steady samples: once they give the oil's viscosity, the design model is rebuilt
         at it (bumpless: the disturbance absorbs the difference). True when it was."""
         seed = self._seed
+        if seed is None:
+            return False
         nu = seed.push(t_s, flow_m3_s, speeds)
         if seed.done:
             self._seed = None
@@ -448,19 +467,19 @@ class AdaptiveMpc(MpcBase):
         self._nu_hat = nu
         self._set_model(self._operating_model(setpoint, nu, speeds), speeds, True)
         self._nu_lin = nu
-        self._reset_rls(self.model)
+        self._reset_rls(self._design)
         # The window was steady: its mean is the flow, and the disturbance the one that holds it there. The
         # filter's own estimate had followed the datasheet oil's drift meanwhile (its prior model was wrong).
-        m = self.model
+        m = self._design
         dq = seed.mean_flow_m3_s - m.flow_m3_s
         n = np.asarray(seed.mean_speeds, dtype=float) - np.asarray(m.speeds, dtype=float)
-        d_before = float(self.kf.x[1])
+        d_before = float(self._filter.x[1])
         d = (1.0 - m.a) * dq - float(m.b @ n) - m.c
-        self.kf.x = np.array([dq, d])
-        P = self.kf.P.copy()
-        P[0, 0] = min(float(P[0, 0]), float(self.kf.R[0, 0]) / max(self.settings.mpc.viscosity_seed_samples, 1))
+        self._filter.x = np.array([dq, d])
+        P = self._filter.P.copy()
+        P[0, 0] = min(float(P[0, 0]), float(self._filter.R[0, 0]) / max(self.settings.mpc.viscosity_seed_samples, 1))
         P[0, 1] = P[1, 0] = 0.0
-        self.kf.P = P
+        self._filter.P = P
         self._d_report_offset += d_before - d
         self._posterior_last = None
         return True
@@ -479,11 +498,11 @@ class AdaptiveMpc(MpcBase):
         self._since_jump += 1
         if not ks.noise_adaptation or self._since_jump < ks.nis_window:
             return
-        if not self.model.is_operating_point:
+        if not self._design.is_operating_point:
             return
-        prior = float(upd.innovation_cov[0, 0]) - float(self.kf.R[0, 0])
+        prior = float(upd.innovation_cov[0, 0]) - float(self._filter.R[0, 0])
         self.noise.update(upd.innovation, [prior])
-        self.kf.R = np.diag(self.noise.R)
+        self._filter.R = np.diag(self.noise.R)
 
     def _jump_test(self, z: float) -> None:
         """Two-sided CUSUM on the normalised innovation; an alarm re-opens the disturbance covariance.
@@ -501,7 +520,7 @@ class AdaptiveMpc(MpcBase):
         self._cusum_lo = max(0.0, self._cusum_lo - z - ks.jump_cusum_drift)
         if max(self._cusum_hi, self._cusum_lo) > ks.jump_cusum_threshold:
             self._cusum_hi = self._cusum_lo = 0.0
-            self.kf.P[1, 1] = max(self.kf.P[1, 1], ks.jump_disturbance_variance)
+            self._filter.P[1, 1] = max(self._filter.P[1, 1], ks.jump_disturbance_variance)
             self._jumps += 1
             self._settled = 0
             self._since_jump = 0
@@ -509,7 +528,7 @@ class AdaptiveMpc(MpcBase):
     def _update_bias(self, pv: ProcessValues, speeds) -> None:
         """Measured minus modelled pressure, filtered: corrects the rows that have a transmitter."""
         gain = self.settings.mpc.pressure_bias_gain
-        if gain == 0.0 or not self.model.is_operating_point:
+        if gain == 0.0 or not self._design.is_operating_point:
             return
         lim = self.settings.mpc.pressure_bias_max_bar
         lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
@@ -527,12 +546,12 @@ class AdaptiveMpc(MpcBase):
 
     # ------------------------------------------------------------------ target
     def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
-        return self._steady_target(self.model, float(self.kf.x[1]), setpoint, lin)
+        return self._steady_target(self._design, float(self._filter.x[1]), setpoint, lin)
 
     # ------------------------------------------------------------------ report
     def _diagnostics(self, obs: _Observation, sol: MpcSolution | None, target: SteadyTarget | None,
                      rung: int) -> MpcDiagnostics:
-        m, kf = self.model, self.kf
+        m, kf = self._design, self._filter
         d = float(kf.x[1])
         return MpcDiagnostics(
             flow_estimate_m3_s=self._flow_estimate(),

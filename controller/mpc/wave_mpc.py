@@ -128,7 +128,25 @@ class WaveMpc(MpcBase):
         self._y_filtered: float | None = None
         self._y_count = 0
         self._qp = QpSolver(settings.mpc.solver, settings.ladder.solution_tolerance)
-        self._gated = np.zeros(0, dtype=int)
+        self._gated: NDArray[np.int_] = np.zeros(0, dtype=int)
+        self._ref_p: Array = np.zeros(0)
+        self._ref_q: Array = np.zeros(0)
+        self._ref_g = 0.0
+
+    # ------------------------------------------------------------------ the filter and model in use
+    @property
+    def _wave(self) -> WaveModel:
+        """The wave design model in use; only asked for once the first observation has built it."""
+        if self.model is None:
+            raise RuntimeError("the wave MPC has no design model before its first observation")
+        return self.model
+
+    @property
+    def _filter(self) -> WaveKalman:
+        """The wave Kalman filter in use; only asked for once the first observation has started it."""
+        if self.kf is None:
+            raise RuntimeError("the wave MPC has no Kalman filter before its first observation")
+        return self.kf
 
     # ------------------------------------------------------------------ the base's hooks
     def _plan(self, obs: dict, setpoint: float, applied) -> tuple[WaveSolution, SteadyTarget]:
@@ -168,14 +186,14 @@ class WaveMpc(MpcBase):
             # Same absolute pressures and flows at every node (both grids are the same for one config),
             # and the same total friction gradient at the present mean flow; biases and covariance kept.
             n = m.n_nodes
-            x = self.kf.x
+            x = self._filter.x
             p_abs = old_ref[0] + x[:n]
             q_abs = old_ref[1] + x[n:2 * n]
             q_bar = float(np.mean(q_abs))
             g_total = old_ref[2] + old.friction_slope * (q_bar - old.flow_m3_s) + float(x[-1])
             g_new = g_total - self._ref_g - m.friction_slope * (q_bar - m.flow_m3_s)
-            z0 = np.concatenate([p_abs - self._ref_p, q_abs - self._ref_q, [g_new], self.kf.z[m.n_states:]])
-            self.kf = self._new_filter(m, z0, self.kf.P * np.outer(self.kf._d, self.kf._d))
+            z0 = np.concatenate([p_abs - self._ref_p, q_abs - self._ref_q, [g_new], self._filter.z[m.n_states:]])
+            self.kf = self._new_filter(m, z0, self._filter.P * np.outer(self._filter._d, self._filter._d))
         else:
             self.kf = None
             self._live = False
@@ -208,9 +226,9 @@ class WaveMpc(MpcBase):
         Q[ns:] = ws.pressure_bias_noise_bar**2
         return WaveKalman(m, C, R, Q, z0, P0)
 
-    def _measurement(self, pv: ProcessValues, y_flow: float | None) -> tuple[Array, Array]:
+    def _measurement(self, pv: ProcessValues, y_flow: float | None) -> tuple[Array, NDArray[np.bool_]]:
         """Deviations of the meter [m^3/s] and the pressure channels [bar] from the operating point, and a mask."""
-        m = self.model
+        m = self._wave
         values = self._measured_pressures(pv)
         y = np.zeros(1 + len(self._channels))
         use = np.zeros(y.size, dtype=bool)
@@ -242,7 +260,7 @@ class WaveMpc(MpcBase):
 
     def _prepare_prediction(self) -> None:
         """Step responses of the meter and every node pressure, and the move matrices (time-invariant)."""
-        m = self.model
+        m = self._wave
         hp, hu, n_u = self.ws.prediction_horizon, self.ws.control_horizon, m.n_inputs
         n = m.n_nodes
         rows = np.vstack([m.meter_row[None, :], np.eye(n, m.n_states)])
@@ -266,7 +284,7 @@ class WaveMpc(MpcBase):
         self._instants = np.array([i for i in range(hp) if i < 5 or (i + 1) % stride == 0])
 
     def _wave_rows(self, rows: list[PressureRow]) -> list[_Rows]:
-        m = self.model
+        m = self._wave
         g = m.grid
         n = m.n_nodes
         rises = np.array(self.line.station_rises_pa(m.speeds, m.flow_m3_s)) / BAR
@@ -285,6 +303,8 @@ class WaveMpc(MpcBase):
                 elif r.name == f"{n2}_dp":
                     w[g.section_start[1]] = 1.0
                     w[g.section_end[0]] = -1.0
+                elif r.x_km is None:
+                    raise ValueError(f"pressure row {r.name} has no position on the line")
                 else:
                     w = m.pressure_row(float(r.x_km))[:n]
                 hit = _Rows(r, w, float(r.value_bar(rises[0], rises[1])))
@@ -295,8 +315,8 @@ class WaveMpc(MpcBase):
     # ------------------------------------------------------------------ observe
     def _flow_estimate(self) -> float:
         if self.kf is None:
-            return self.model.flow_m3_s
-        return float(self.model.flow_m3_s + self.model.meter_row @ self.kf.x)
+            return self._wave.flow_m3_s
+        return float(self._wave.flow_m3_s + self._wave.meter_row @ self._filter.x)
 
     def _steady_start(self, speeds: tuple[float, ...], y: float | None, pv: ProcessValues | None = None) -> None:
         """Filter from a steady state at the measured speeds, g_d fitted to the (low-passed) meter.
@@ -305,7 +325,7 @@ class WaveMpc(MpcBase):
         covariance of the wave states is that of g_d mapped through the steady
         state, so the first samples correct flows, pressures and g_d together.
         """
-        m = self.model
+        m = self._wave
         dn = np.asarray(speeds) - self._n0
         q_lin = m.flow_m3_s + float(m.static_gain @ dn)
         # The prior of g_d: what the low-passed meter says once it has seen enough samples, else nothing
@@ -364,10 +384,10 @@ class WaveMpc(MpcBase):
             s0 = np.asarray(self._speeds_last, dtype=float) - self._n0
             s1 = np.asarray(speeds, dtype=float) - self._n0
             for j in range(cycles):
-                self.kf.predict(s0 + (s1 - s0) * j / cycles, s0 + (s1 - s0) * (j + 1) / cycles)
+                self._filter.predict(s0 + (s1 - s0) * j / cycles, s0 + (s1 - s0) * (j + 1) / cycles)
             if cycles > 0:
                 yv, use = self._measurement(pv, y)
-                e, S = self.kf.innovation(yv, use)
+                e, S = self._filter.innovation(yv, use)
                 z2 = e * e / np.diag(S)  # per-channel normalised innovation squared
                 if use[0]:
                     nis = float(z2[0])
@@ -378,12 +398,12 @@ class WaveMpc(MpcBase):
                 outlier = bool(use[0] and not gate[0])
                 # A transmitter gated out cycle after cycle has a wrong bias, not spikes: restart its bias.
                 self._gated = np.where(use[1:] & ~gate[1:], self._gated + 1, 0)
-                for j in np.flatnonzero(self._gated >= self.ws.pressure_regate_cycles):
-                    self.kf.reset_bias(int(j), yv[1 + j], self.ws.pressure_bias_initial_bar**2)
-                    self._gated[j] = 0
+                for jj in np.flatnonzero(self._gated >= self.ws.pressure_regate_cycles):
+                    self._filter.reset_bias(int(jj), yv[1 + jj], self.ws.pressure_bias_initial_bar**2)
+                    self._gated[jj] = 0
                 use &= gate
                 if np.any(use):
-                    zg = self.kf.update(yv, use)
+                    zg = self._filter.update(yv, use)
                     updated = bool(use[0])
                     self._jump_test(zg)
             if y is not None and abs(y - setpoint) > 3.0 * band:
@@ -412,27 +432,29 @@ class WaveMpc(MpcBase):
             age = self._run_hi if self._cusum_hi > self._cusum_lo else self._run_lo
             self._cusum_hi = self._cusum_lo = 0.0
             self._run_hi = self._run_lo = 0
-            self.kf.reopen_g(self.ws.jump_friction_variance, min(age, self.ws.prediction_horizon))
+            self._filter.reopen_g(self.ws.jump_friction_variance, min(age, self.ws.prediction_horizon))
             self._jumps += 1
 
     def _update_viscosity(self, updated: bool) -> None:
         """Viscosity whose friction at Q0 equals G(Q0) + g_d (low-pass); re-linearise when it moved."""
         if not (self._live and updated):
             return
-        m = self.model
-        target = self._ref_g + float(self.kf.x[-1])
+        m = self._wave
+        target = self._ref_g + float(self._filter.x[-1])
         nu = _viscosity_for_gradient(self.line, m.flow_m3_s, target, m.viscosity_m2_s)
         if nu is None:
             return
         ms = self.settings.mpc
         g = min(self.cycle_s / ms.viscosity_filter_s, 1.0)
         self._nu_hat += g * (nu - self._nu_hat)
-        if abs(self._nu_hat / self._nu_lin - 1.0) > ms.relinearise_viscosity_change and not self.monitor.fault:
-            self._build_model(self._setpoint_frame, self._nu_hat)
+        frame = self._setpoint_frame
+        if (frame is not None and abs(self._nu_hat / self._nu_lin - 1.0) > ms.relinearise_viscosity_change
+                and not self.monitor.fault):
+            self._build_model(frame, self._nu_hat)
             self._relin = "viscosity"
 
     def _node_pressures_now(self) -> Array:
-        return self._ref_p + (self.kf.x[: self.model.n_nodes] if self.kf is not None else 0.0)
+        return self._ref_p + (self._filter.x[: self._wave.n_nodes] if self.kf is not None else 0.0)
 
     def _update_bias(self, pv: ProcessValues) -> None:
         gain = self.settings.mpc.pressure_bias_gain
@@ -444,6 +466,8 @@ class WaveMpc(MpcBase):
         rows = [r for r in self.pmap.measured_rows if r.tag in measured]
         for wr in self._wave_rows(rows):
             r = wr.row
+            if r.tag is None:
+                continue
             v = measured[r.tag]
             if r.tag in pv.bad or not math.isfinite(v):
                 continue
@@ -455,7 +479,7 @@ class WaveMpc(MpcBase):
     # ------------------------------------------------------------------ target
     def _disturbance_flow(self) -> float:
         """Steady metered-flow change the estimated friction disturbance causes at fixed speeds. [m^3/s]"""
-        return float(self.model.disturbance_gain * self.kf.x[-1])
+        return float(self._wave.disturbance_gain * self._filter.x[-1])
 
     def _target(self, setpoint: float, lin: RiseLinearisation) -> SteadyTarget:
         lm = self.lumped
@@ -472,7 +496,7 @@ class WaveMpc(MpcBase):
         hit = self._free_cache.get(key)
         if hit is not None:
             return hit
-        m = self.model
+        m = self._wave
         hp = self.ws.prediction_horizon
         r = m.meter_row.copy() if key == "meter" else np.eye(1, m.n_states, int(key))[0]
         rows = np.empty((hp, m.n_states))
@@ -487,11 +511,11 @@ class WaveMpc(MpcBase):
 
     def _solve(self, speeds_now: Array, applied: Array, target: SteadyTarget) -> WaveSolution:
         ws, ms = self.ws, self.settings.mpc
-        m = self.model
+        m = self._wave
         hp, hu, n_u = ws.prediction_horizon, ws.control_horizon, m.n_inputs
         # State at k+1 with this cycle's ramp to ``applied``; from there the speeds are held.
         held = applied - self._n0
-        x1 = self._Fs @ self.kf.x + m.G_old @ (speeds_now - self._n0) + m.G_new @ held
+        x1 = self._Fs @ self._filter.x + m.G_old @ (speeds_now - self._n0) + m.G_new @ held
         Om, Wm = self._free_operator("meter")
         y_free = Om @ x1 + Wm @ held
         S_free = np.empty((hp + 1, n_u))
@@ -545,19 +569,19 @@ class WaveMpc(MpcBase):
             de = (e[1:] - e[:-1]).reshape(-1)
             # The rate limit binds where the moves act at once (the first instants) and where a wave
             # arrives; the same instants as the pressure limits keep the QP small.
-            keep = np.zeros((hp, len(discharge)), dtype=bool)
-            keep[idx] = True
-            keep = keep.reshape(-1)
+            instants = np.zeros((hp, len(discharge)), dtype=bool)
+            instants[idx] = True
+            keep = instants.reshape(-1)
             dE, de = dE[keep], de[keep]
-            lim = np.full(de.size, self._step_bar)
+            step = np.full(de.size, self._step_bar)
             c = np.tile([cols[f"rate_{w.row.name}"] for w in discharge], idx.size)
-            cons.append(soft_rows(dE, de, -lim, lim, c, nz))
+            cons.append(soft_rows(dE, de, -step, step, c, nz))
         lb_u, ub_u = move_bounds(n_u, hu, self.limits.rate_per_cycle)
         lb = np.concatenate([lb_u, np.zeros(len(groups))])
         ub = np.concatenate([ub_u, np.full(len(groups), math.inf)])
         data = assemble(costs, cons, lb, ub, n_moves, groups, ms.slack_penalty, ms.slack_quadratic)
         res = self._qp.solve(data)
-        if not res.ok:
+        if not res.ok or res.x is None:
             return WaveSolution(False, tuple(applied), np.tile(applied, (hu, 1)), res.status, {}, res.solve_ms,
                                 data.G.shape[0], np.zeros(0))
         du = res.x[:n_moves].reshape(hu, n_u)
@@ -570,8 +594,8 @@ class WaveMpc(MpcBase):
     # ------------------------------------------------------------------ report
     def _diagnostics(self, obs: dict, sol: WaveSolution | None, target: SteadyTarget | None,
                      rung: int) -> MpcDiagnostics:
-        m = self.model
-        g_d = float(self.kf.x[-1]) if self.kf is not None else 0.0
+        m = self._wave
+        g_d = float(self._filter.x[-1]) if self.kf is not None else 0.0
         nis = obs["nis"]
         return MpcDiagnostics(
             flow_estimate_m3_s=self._flow_estimate(),
