@@ -99,6 +99,14 @@ class MpcBase(ABC):
         self._unreachable_count = 0
         self._fault_cycles = 0
         self._commanding = False
+        # The tags the measurements arrive under, spelled once (every cycle reads them).
+        st = plant_config.pipeline.stations
+        self._speed_tags = tuple(f"{s.name.lower()}_speed" for s in st)
+        self._pressure_tags = (f"{st[0].name.lower()}_discharge_pressure_bar",
+                               f"{st[1].name.lower()}_suction_pressure_bar",
+                               f"{st[1].name.lower()}_discharge_pressure_bar")
+        self._route_tags = tuple(f"route_{km:g}km_pressure_bar".replace(".", "p")
+                                 for km in plant_config.pipeline.route_points_km)
 
     # ------------------------------------------------------------------ the design's hooks
     @abstractmethod
@@ -213,22 +221,17 @@ class MpcBase(ABC):
     def _measured_speeds(self, pv: ProcessValues, applied) -> tuple[float, ...]:
         """The drives' measured speeds; the commanded one where a speed transmitter is bad."""
         out = []
-        for k, st in enumerate(self.config.pipeline.stations):
-            tag = f"{st.name.lower()}_speed"
+        for k, tag in enumerate(self._speed_tags):
             v = pv.speeds[k]
             out.append(float(applied[k]) if tag in pv.bad or not math.isfinite(v) else float(v))
         return tuple(out)
 
     def _measured_pressures(self, pv: ProcessValues) -> dict[str, float]:
         """The pressure transmitters the pressure map has rows for, by tag (validity is the caller's check)."""
-        st = self.config.pipeline.stations
-        measured = {
-            f"{st[0].name.lower()}_discharge_pressure_bar": pv.discharge_bar[0],
-            f"{st[1].name.lower()}_suction_pressure_bar": pv.suction_bar[1],
-            f"{st[1].name.lower()}_discharge_pressure_bar": pv.discharge_bar[1],
-        }
-        for km, v in zip(self.config.pipeline.route_points_km, pv.route_pressure_bar, strict=False):
-            measured[f"route_{km:g}km_pressure_bar".replace(".", "p")] = v
+        d1, s2, d2 = self._pressure_tags
+        measured = {d1: pv.discharge_bar[0], s2: pv.suction_bar[1], d2: pv.discharge_bar[1]}
+        for tag, v in zip(self._route_tags, pv.route_pressure_bar, strict=False):
+            measured[tag] = v
         return measured
 
     def _reference_speeds(self, flow: float) -> tuple[float, ...]:
