@@ -101,6 +101,8 @@ class LineObservationModel:
         self._rho_g_bar_m = pipeline.density_kg_m3 * G_M_S2 / BAR
         self._a0 = np.array([s.pump.a0_m for s in st])
         self._a1 = np.array([s.pump.a1_s2_m5 for s in st])
+        self._a0_list = [float(v) for v in self._a0]
+        self._a1_list = [float(v) for v in self._a1]
         z0 = float(pipeline.elevation_m(0.0))
         self._z0 = z0
         rows: list[_Row] = [
@@ -147,12 +149,17 @@ class LineObservationModel:
     # ---------------------------------------------------------------- the model
     def rises_bar(self, flow: float, speeds: Sequence[float], running: Sequence[bool]) -> tuple[NDArray, NDArray]:
         """Each station's rise [bar] and its derivative with respect to Q [bar/(m^3/s)]."""
-        n = np.asarray(speeds, dtype=float)
-        on = np.asarray(running, dtype=bool)
-        head = self._a0 * n * n - self._a1 * flow * flow
-        lift = on & (head > 0.0)
-        rise = np.where(lift, self._rho_g_bar_m * head, 0.0)
-        d_rise = np.where(lift, -2.0 * self._rho_g_bar_m * self._a1 * flow, 0.0)
+        # In floats, station by station: the same operations as on arrays, without their per-call cost (this
+        # runs a few times a cycle).
+        rho = self._rho_g_bar_m
+        rise = np.zeros(self.n_stations)
+        d_rise = np.zeros(self.n_stations)
+        for k, (a0, a1, n, on) in enumerate(zip(self._a0_list, self._a1_list, speeds, running, strict=True)):
+            n = float(n)
+            head = a0 * n * n - a1 * flow * flow
+            if bool(on) and head > 0.0:
+                rise[k] = rho * head
+                d_rise[k] = -2.0 * rho * a1 * flow
         return rise, d_rise
 
     def predict(self, theta: NDArray, speeds, running, rows: Sequence[int] | None = None) -> tuple[NDArray, NDArray]:

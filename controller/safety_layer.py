@@ -134,6 +134,8 @@ class SafetyLayer:
         self._rho_g = p.density_kg_m3 * G_M_S2 / BAR  # bar per m of head
         self._a0 = np.array([s.pump.a0_m for s in st])
         self._a1 = np.array([s.pump.a1_s2_m5 for s in st])
+        self._a0_list = [float(v) for v in self._a0]
+        self._a1_list = [float(v) for v in self._a1]
         self._x_st = np.array([s.position_km for s in st])
         # The nodes of the route, and the coefficients c_k(x) of each station's rise in each pressure.
         self.x_km = self.line.x_m / 1e3
@@ -169,11 +171,16 @@ class SafetyLayer:
     # ---------------------------------------------------------------- the line state
     def _rises(self, speeds: NDArray, flow: float, on: NDArray) -> tuple[NDArray, NDArray, NDArray]:
         """Rise [bar], d rise / d n [bar] and d rise / d Q [bar s/m^3] of each station."""
-        head = self._a0 * speeds * speeds - self._a1 * flow * flow
-        lift = on & (head > 0.0)
-        rise = np.where(lift, self._rho_g * head, 0.0)
-        d_n = np.where(lift, 2.0 * self._rho_g * self._a0 * speeds, 0.0)
-        d_q = np.where(lift, -2.0 * self._rho_g * self._a1 * flow, 0.0)
+        # In floats, station by station: the same operations as on arrays, without their per-call cost.
+        rho = self._rho_g
+        rise, d_n, d_q = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
+        for k, (a0, a1, n, running) in enumerate(zip(self._a0_list, self._a1_list, speeds.tolist(), on.tolist(),
+                                                     strict=True)):
+            head = a0 * n * n - a1 * flow * flow
+            if running and head > 0.0:
+                rise[k] = rho * head
+                d_n[k] = 2.0 * rho * a0 * n
+                d_q[k] = -2.0 * rho * a1 * flow
         return rise, d_n, d_q
 
     def observe(self, rec: Reconciliation | None, values: dict[str, float], bad: frozenset[str],

@@ -9,6 +9,8 @@ lower case (``nps1``).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 from oilline.config import PipelineConfig
 
 __all__ = ["FLOW", "HEAD_FLOW", "TANK_PRESSURE", "station_tag", "route_tag", "measurement_names"]
@@ -20,11 +22,13 @@ HEAD_FLOW = "head_flow_m3_s"
 TANK_PRESSURE = "tank_pressure_bar"
 
 
+@lru_cache(maxsize=4096)  # pure, and asked for dozens of times a cycle
 def station_tag(station_name: str, role: str) -> str:
     """Tag name of a per-station signal: ``station_tag("NPS2", "run") == "nps2_run"``."""
     return f"{station_name.lower()}_{role}"
 
 
+@lru_cache(maxsize=1024)
 def route_tag(km: float) -> str:
     """Tag name of the pressure transmitter at a route point: ``route_76km_pressure_bar``."""
     return f"route_{km:g}km_pressure_bar".replace(".", "p")
