@@ -30,13 +30,12 @@ each call, ``time.perf_counter``; the machine is printed with it.
 
 from __future__ import annotations
 
-import argparse
-import json
 import platform
 import time
 import warnings
 
 import numpy as np
+from bench_mpc import cli, percentiles  # bench/ is the script's own directory, first on sys.path
 
 from controller.base import ProcessValues
 from controller.mpc.adaptive import AdaptiveMpc
@@ -168,9 +167,7 @@ def run(cycles: int, solver: str, seed: int = 1) -> dict:
         applied = o.speeds
         out = plant.step(applied, 2.0)
 
-    def pct(v):
-        return {"p50": float(np.median(v)), "p99": float(np.percentile(v, 99)), "max": float(np.max(v))}
-
+    pct = percentiles
     return {
         "machine": f"{platform.processor() or platform.machine()}, python {platform.python_version()}",
         "cycles_compared": len(ours_ms), "solver": solver, "pressure_rows_in_do_mpc": n_rows if dompc else 0,
@@ -182,11 +179,7 @@ def run(cycles: int, solver: str, seed: int = 1) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=600)
-    ap.add_argument("--solver", default="daqp", choices=["daqp", "clarabel", "osqp"])
-    args = ap.parse_args()
-    print(json.dumps(run(args.cycles, args.solver), indent=2))
+    cli(run, 600, __doc__)
 
 
 if __name__ == "__main__":

@@ -60,21 +60,29 @@ def run(cycles: int, solver: str = "daqp", seed: int = 1) -> dict:
         applied = o.speeds
         out = plant.step(applied, 2.0)
 
-    def pct(v):
-        return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(np.max(v))} if v else None
-
+    pct = percentiles
     return {"solver": solver, "cycles": cycles, "step_ms": pct(step_ms), "step_cpu_ms": pct(cpu_ms),
             "qp_ms": pct(qp_ms),
             "target_qp_ms": pct(target_ms), "target_qp_cycles": len(target_ms),
             "qp_iterations_p50": float(np.percentile(iters, 50))}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cycles", type=int, default=3600)
+def percentiles(v) -> dict | None:
+    """p50, p99 and max of a sample (None for an empty one)."""
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(np.max(v))} if v else None
+
+
+def cli(run_fn, default_cycles: int, doc: str) -> None:
+    """The MPC benchmarks' command line: --cycles, --solver; prints the result as JSON."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=default_cycles)
     ap.add_argument("--solver", default="daqp", choices=["daqp", "clarabel", "osqp"])
     args = ap.parse_args()
-    print(json.dumps(run(args.cycles, args.solver), indent=2))
+    print(json.dumps(run_fn(args.cycles, args.solver), indent=2))
+
+
+def main() -> None:
+    cli(run, 3600, __doc__)
 
 
 if __name__ == "__main__":
