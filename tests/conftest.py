@@ -54,8 +54,8 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_moc_closed_loop": (UNIT,),           # controllers against the MOC plant (offline loop)
     "test_mpc_qp": (UNIT,),                    # MPC formulation, real QPs
     "test_mpc_closed_loop": (UNIT,),           # MPC against the lumped plant (in-process harness)
-    "test_mpc_diagnostics": (UNIT,),
-    "test_mpc_fast_cycle": (UNIT,),            # condensed QP, persistent DAQP, row selection against their specs           # the MPC's typed cycle report and its mapping
+    "test_mpc_diagnostics": (UNIT,),           # the MPC's typed cycle report and its mapping
+    "test_mpc_fast_cycle": (UNIT,),            # condensed QP, persistent DAQP, row selection against their specs
     "test_mpc_warm_restart": (UNIT,),          # MPC state saved and restored
     "test_mpc_viscosity_seed": (UNIT,),        # the cold start's viscosity from the steady balance
     "test_noise_adaptation": (UNIT,),          # meter noise learned from the innovations

@@ -92,7 +92,12 @@ def test_fast_row_selection_chooses_what_the_definition_chooses(line):
     with_nodes = 0
     for i in range(3000):
         r1, r2 = float(rng.uniform(0.0, 80.0)), float(rng.uniform(0.0, 80.0))
-        spread = rng.uniform(0.1, 30.0, size=2) if i % 2 else float(rng.uniform(0.1, 30.0))
+        # Scalars, pairs and one-element arrays; now and then a spread below zero (no caller makes one, but
+        # the choice must still be the definition's).
+        spread = (rng.uniform(0.1, 30.0, size=2) if i % 3 == 0 else float(rng.uniform(0.1, 30.0)) if i % 3 == 1
+                  else rng.uniform(0.1, 30.0, size=1))
+        if i % 10 == 0:
+            spread = -np.atleast_1d(spread)
         fast = [r.name for r in pmap.select_rows(r1, r2, spread)]
         assert fast == _brute_force_rows(pmap, r1, r2, spread), (r1, r2, spread)
         with_nodes += any(n.startswith("line_") for n in fast)
@@ -162,3 +167,58 @@ def test_a_failed_daqp_solve_is_reported_and_the_next_one_starts_cold():
                  list(data.slack_names))
     res = solver.solve(nan)
     assert not res.ok and res.x is None
+
+
+def test_warm_daqp_solves_what_a_cold_one_does():
+    """The warm start changes where the active set search begins, never where it ends."""
+    qps = _closed_loop_qps(80)
+    warm = QpSolver("daqp", 1e-5)
+    for data in qps:
+        a, b = warm.solve(data), QpSolver("daqp", 1e-5).solve(data)
+        assert a.ok and b.ok
+        np.testing.assert_allclose(a.x, b.x, rtol=0.0, atol=1e-9)
+
+
+def test_daqp_solves_the_target_qp_as_clarabel_does(line):
+    """The steady target's QP (the shortcut off) with the kept DAQP workspace, over a sweep of setpoints."""
+    from controller.mpc.target import steady_target
+
+    s = MpcSettings()
+    pmap = PressureMap(line, s.pressure_margin_bar, s.suction_margin_bar)
+    daqp_qp, clarabel_qp = QpSolver("daqp", 1e-6), QpSolver("clarabel", 1e-6)
+    kw = dict(split_weight=1.0, flow_penalty=1e4, slack_penalty=1e5, slack_quadratic=1e-2, shortcut=False)
+    for setpoint in np.linspace(0.40, 0.76, 13):  # the last ones beyond the line's range: limits active
+        sp = steady_point_for_flow(line, 0.55, 4e-6)
+        m = linearise_exact(line, 0.55, sp.speeds, 4e-6, DT)
+        lin = RiseLinearisation.at(line, sp.speeds, 0.55)
+        a = steady_target(m, -5e-4, float(setpoint), sp.speeds, lin, pmap, (0.5, 0.5), (1.1, 1.1), {}, qp=daqp_qp, **kw)
+        b = steady_target(m, -5e-4, float(setpoint), sp.speeds, lin, pmap, (0.5, 0.5), (1.1, 1.1), {},
+                          qp=clarabel_qp, **kw)
+        assert a.ok and b.ok and a.status == b.status == "solved"
+        np.testing.assert_allclose(a.speeds, b.speeds, atol=1e-5)
+        assert a.flow_m3_s == pytest.approx(b.flow_m3_s, abs=1e-6)
+
+
+def test_daqp_takes_read_only_arrays_and_problems_without_rows():
+    solver = QpSolver("daqp", 1e-8)
+    P = np.diag([2.0, 4.0])
+    P.flags.writeable = False
+    q = np.array([-2.0, -4.0])
+    box = QpData(P, q, np.zeros((0, 2)), np.zeros(0), np.array([-1.0, -1.0]), np.array([0.5, 2.0]), 2)
+    for _ in range(3):  # set up afresh each time: DAQP cannot update a problem with no rows in place
+        res = solver.solve(box)
+        assert res.ok
+        np.testing.assert_allclose(res.x, [0.5, 1.0], atol=1e-9)
+
+
+def test_the_solution_check_is_not_blinded_by_one_nan_limit():
+    """A NaN (or a -inf) right-hand side leaves its own row unchecked, never the others."""
+    from controller.mpc.qp import check_solution
+
+    G = np.array([[1.0, 0.0], [0.0, 1.0]])
+    x = np.array([0.0, 5.0])
+    for bad in (math.nan, -math.inf):
+        data = QpData(np.eye(2), np.zeros(2), G, np.array([bad, 0.0]), np.full(2, -10.0), np.full(2, 10.0), 2)
+        assert check_solution(data, x, 1e-6) is not None  # row 2 is broken by 5
+    data = QpData(np.eye(2), np.zeros(2), G, np.zeros(2), np.array([math.nan, -10.0]), np.array([10.0, 1.0]), 2)
+    assert check_solution(data, x, 1e-6) == "bounds"  # x2 = 5 above its bound 1, whatever x1's NaN bound

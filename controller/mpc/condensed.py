@@ -55,6 +55,7 @@ class _RowSet:
     """
 
     names: tuple[str, ...]
+    rows: tuple[PressureRow, ...]
     groups: list[str]
     """Slack groups, in column order: the rows' groups (sorted), then one rate group per discharge row."""
     g_template: Array
@@ -157,7 +158,9 @@ class CondensedQp:
     def _row_set(self, rows: list[PressureRow], discharge: list[PressureRow]) -> _RowSet:
         key = tuple(r.name for r in rows)
         rs = self._row_sets.get(key)
-        if rs is not None:
+        # The names find the set; the rows themselves must be the ones it was built from (a pressure map
+        # replaced with other limits has rows of the same names).
+        if rs is not None and len(rs.rows) == len(rows) and all(a is b for a, b in zip(rs.rows, rows, strict=True)):
             return rs
         hp, k = self.hp, self.n_moves
         groups = sorted({r.group for r in rows}) + [f"rate_{r.name}" for r in discharge]
@@ -191,7 +194,7 @@ class CondensedQp:
         q_t[slack] = np.broadcast_to(np.asarray(self.slack_penalty, dtype=float), slack.shape)
         p_t[slack, slack] = 2.0 * self.slack_quadratic
         rs = _RowSet(
-            names=key, groups=groups, g_template=g, p_template=p_t, q_template=q_t,
+            names=key, rows=tuple(rows), groups=groups, g_template=g, p_template=p_t, q_template=q_t,
             lb=np.concatenate([self._move_lb, np.zeros(len(groups))]),
             ub=np.concatenate([self._move_ub, np.full(len(groups), math.inf)]),
             n_speed=n_speed, t1=t1, t0=t0,

@@ -354,8 +354,8 @@ class PressureMap:
         (the minimum of an affine family over a box sits at a corner).
         ``spread_bar`` is a scalar or one value per station. [bar]
         """
-        if np.ndim(spread_bar) == 0:
-            s1 = s2 = float(spread_bar)
+        if np.ndim(spread_bar) == 0 or np.size(spread_bar) == 1:
+            s1 = s2 = float(np.ravel(spread_bar)[0])
         else:
             s1, s2 = float(spread_bar[0]), float(spread_bar[1])
         out = []
@@ -367,8 +367,9 @@ class PressureMap:
         # A node can bind when its smallest margin over the box (at a corner: the centre's less the reach) is
         # within the reach. A first look over all node limits at once keeps those near that; the corners are
         # evaluated exactly for them alone, which chooses what evaluating them for every node would.
-        first = (self._lim_x @ np.array([1.0, r1_bar, r2_bar]) - self._lim_x_abs @ np.array([2.0 * s1, 2.0 * s2])
-                 <= self._lim_tol)
+        # (|s| + s: the corners lie |s| from the centre, the reach is s; the same as 2 s for a spread >= 0.)
+        first = (self._lim_x @ np.array([1.0, r1_bar, r2_bar])
+                 - self._lim_x_abs @ np.array([abs(s1) + s1, abs(s2) + s2]) <= self._lim_tol)
         near = np.flatnonzero(first)
         if near.size == 0:
             return out

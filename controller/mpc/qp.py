@@ -435,12 +435,15 @@ class QpSolver:
 
     def _daqp(self, data: QpData) -> tuple[Array | None, int, int]:
         nz, m = data.q.size, data.G.shape[0]
+        # DAQP writes into what it is handed and refuses read-only arrays: copies only where one is.
+        P, q, G = (np.require(a, dtype=np.float64, requirements=["C", "W"]) for a in (data.P, data.q, data.G))
         upper = np.concatenate([np.minimum(data.ub, _DAQP_INF), data.h])
         lower = np.concatenate([np.maximum(data.lb, -_DAQP_INF), np.full(m, -_DAQP_INF)])
         iterations = 0
-        if self._model is not None and self._shape == (nz, m):
+        # A problem with no rows (bounds only) is set up afresh each time: DAQP cannot update one in place.
+        if self._model is not None and self._shape == (nz, m) and m > 0:
             model = self._model
-            if model.update(H=data.P, f=data.q, A=data.G, bupper=upper, blower=lower) >= 0:  # type: ignore[attr-defined]
+            if model.update(H=P, f=q, A=G, bupper=upper, blower=lower) >= 0:  # type: ignore[attr-defined]
                 x, _, exitflag, info = model.solve()  # type: ignore[attr-defined]
                 iterations = int(info["iterations"])
                 if exitflag >= 1:
@@ -448,7 +451,7 @@ class QpSolver:
         # A new shape, or a warm solve that failed: set the workspace up from scratch.
         model = daqp.Model()
         self.setups += 1
-        if model.setup(data.P, data.q, data.G, upper, lower)[0] < 0:
+        if model.setup(P, q, G, upper, lower)[0] < 0:
             self.reset()
             return None, -1, iterations
         x, _, exitflag, info = model.solve()
@@ -472,12 +475,13 @@ def check_solution(data: QpData, x: Array, tolerance: float) -> str | None:
         return "wrong size"
     if not np.isfinite(x).all():
         return "not finite"
-    if (data.lb - x).max(initial=-math.inf) > tolerance or (x - data.ub).max(initial=-math.inf) > tolerance:
+    # Element by element: a NaN limit leaves its own row unchecked, never the others (a max would be NaN).
+    if (x < data.lb - tolerance).any() or (x > data.ub + tolerance).any():
         return "bounds"
     if data.G.shape[0]:
         viol = data.G @ x - data.h
-        if (viol - tolerance * (1.0 + np.abs(data.h))).max() > 0.0:
-            return f"constraint residual {float(viol.max()):.3g}"
+        if (viol > tolerance * (1.0 + np.abs(data.h))).any():
+            return f"constraint residual {float(np.nanmax(viol)):.3g}"
     return None
 
 
