@@ -408,8 +408,8 @@ class AdaptiveMpc(MpcBase):
                 # Learn only where the regression holds: d_hat settled (it is subtracted from the target),
                 # and the flow within the range where the linear model is valid.
                 valid = (abs(phi) <= rs.validity_fraction * m.flow_m3_s and self._settled >= rs.settle_cycles
-                         and float(np.max(np.abs(s1 - n_lin))) <= rs.speed_validity
-                         and float(np.max(np.abs(s0 - n_lin))) <= rs.speed_validity)
+                         and _max_abs_deviation(s1, n_lin) <= rs.speed_validity
+                         and _max_abs_deviation(s0, n_lin) <= rs.speed_validity)
                 learn = flow_ok and not outlier and not self.monitor.fault and valid
                 floor = self.settings.rls.excitation_sigmas * math.sqrt(max(self._posterior_var_last, 0.0))
                 res = self.rls.update([phi], target, learn=learn, noise_floor=floor)
@@ -585,3 +585,14 @@ class AdaptiveMpc(MpcBase):
                 float(target.solve_ms)),
             slack={g: float(v) for g, v in sol.slack.items()} if sol is not None and sol.ok else {},
         )
+
+
+def _max_abs_deviation(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| over the stations, NaN if any is NaN (as numpy's max): in floats, it runs every cycle."""
+    out = 0.0
+    for x, y in zip(a.tolist(), b.tolist(), strict=True):
+        v = abs(x - y)
+        if v != v:
+            return math.nan
+        out = max(out, v)
+    return out

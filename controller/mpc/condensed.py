@@ -259,7 +259,8 @@ class CondensedQp:
         rise[:, 0] += rise_now - rise_app
         t1, t0 = rs.t1, rs.t0
         G = rs.g_template.copy()
-        G[rs.n_speed:, :k] = np.tensordot(g, rs.m, axes=1) - (rs.coef @ h_flow)[:, None] * (phi_ext[t1] - phi_ext[t0])
+        speeds_part = (g @ rs.m.reshape(self.n_u, -1)).reshape(-1, k)
+        G[rs.n_speed:, :k] = speeds_part - (rs.coef @ h_flow)[:, None] * (phi_ext[t1] - phi_ext[t0])
         rhs = rs.rhs - ((rise[:, t1] - rs.rate * rise[:, t0]) * rs.coef.T).sum(axis=0)
         if bias_bar:
             bias = np.array([bias_bar.get(n, 0.0) for n in rs.names])
