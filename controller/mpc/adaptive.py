@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.base import ProcessValues
-from controller.mpc.base import MpcBase
+from controller.mpc.base import MpcBase, built
 from controller.mpc.design_model import (
     DesignModel,
     linearise_exact,
@@ -121,17 +121,11 @@ class AdaptiveMpc(MpcBase):
     # ------------------------------------------------------------------ the filter and model in use
     @property
     def _design(self) -> DesignModel:
-        """The design model in use; only asked for once the first observation has built it."""
-        if self.model is None:
-            raise RuntimeError("the MPC has no design model before its first observation")
-        return self.model
+        return built(self.model, "design model")
 
     @property
     def _filter(self) -> KalmanFilter:
-        """The Kalman filter in use; only asked for once the first observation has started it."""
-        if self.kf is None:
-            raise RuntimeError("the MPC has no Kalman filter before its first observation")
-        return self.kf
+        return built(self.kf, "Kalman filter")
 
     # ------------------------------------------------------------------ the base's hooks
     def _plan(self, obs: _Observation, setpoint: float, applied) -> tuple[MpcSolution, SteadyTarget]:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -47,6 +47,15 @@ def ladder_status(rung: int, estimator_fault: bool, unreachable: bool) -> str:
         return "setpoint_unreachable"
     return "ok"
 
+
+T = TypeVar("T")
+
+
+def built(value: T | None, what: str) -> T:
+    """``value``, once the first observation has built it; a design asks for its filter and model so."""
+    if value is None:
+        raise RuntimeError(f"the MPC has no {what} before its first observation")
+    return value
 
 class MpcBase(ABC):
     """The shared machinery of an MPC design; see the module docstring.

@@ -127,16 +127,16 @@ class CondensedQp:
         # I_new[l-1, j] = 1 when move j is in S_l; I_old the same for S_(l-1).
         lags = np.arange(1, hp + 1)[:, None]
         moves = np.arange(hu)[None, :]
-        self._i_new = (moves < np.minimum(lags, hu)).astype(float)
-        self._i_old = (moves < np.minimum(lags - 1, hu)).astype(float)
+        i_new = (moves < np.minimum(lags, hu)).astype(float)
+        i_old = (moves < np.minimum(lags - 1, hu)).astype(float)
         diff = lags - lags.T
         self._lag = np.where(diff >= 0, diff, 0)
         self._lower = (diff >= 0).astype(float)
         self._powers = np.arange(hp, dtype=float)
         # The same per column of dU (move j of station u is column j n_u + u).
         self._col_station = np.tile(np.arange(n_u), hu)
-        self._i_old_k = np.repeat(self._i_old, n_u, axis=1)
-        self._i_new_k = np.repeat(self._i_new, n_u, axis=1)
+        self._i_old_k = np.repeat(i_old, n_u, axis=1)
+        self._i_new_k = np.repeat(i_new, n_u, axis=1)
         # Cost terms that do not change: the moves' weight, and the split term's structure per station,
         # sum_i M_i[u]^T M_i[u] and sum_i M_i[u] over the prediction horizon.
         self._p_move = 2.0 * self.w_move * np.eye(k)

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 from scipy import sparse
 
 from controller.base import ProcessValues
-from controller.mpc.base import MpcBase
+from controller.mpc.base import MpcBase, built
 from controller.mpc.design_model import BAR, PressureRow, linearise_exact
 from controller.mpc.diagnostics import MpcDiagnostics, TargetReport
 from controller.mpc.kalman import WaveKalman
@@ -136,17 +136,11 @@ class WaveMpc(MpcBase):
     # ------------------------------------------------------------------ the filter and model in use
     @property
     def _wave(self) -> WaveModel:
-        """The wave design model in use; only asked for once the first observation has built it."""
-        if self.model is None:
-            raise RuntimeError("the wave MPC has no design model before its first observation")
-        return self.model
+        return built(self.model, "wave design model")
 
     @property
     def _filter(self) -> WaveKalman:
-        """The wave Kalman filter in use; only asked for once the first observation has started it."""
-        if self.kf is None:
-            raise RuntimeError("the wave MPC has no Kalman filter before its first observation")
-        return self.kf
+        return built(self.kf, "wave Kalman filter")
 
     # ------------------------------------------------------------------ the base's hooks
     def _plan(self, obs: dict, setpoint: float, applied) -> tuple[WaveSolution, SteadyTarget]:
