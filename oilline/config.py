@@ -34,6 +34,8 @@ __all__ = [
     "default_config_dir",
     "load_toml_model",
     "load_plant_config",
+    "builtin_lines",
+    "line_config_path",
 ]
 
 G_M_S2 = 9.81
@@ -67,21 +69,82 @@ class ElevationTerm(Frozen):
 
 
 class PumpCurve(Frozen):
-    """Station head H = a0 n^2 - a1 Q^2 (affinity law in n, n relative speed)."""
+    """Station head H = a0 n^2 - a1 Q^2 (affinity law in n, n relative speed), and its efficiency.
+
+    The efficiency follows the affinity law too: at speed n the pumps run at the point of the rated curve
+    with flow Q / n, whose efficiency is the parabola through 0 and the best efficiency point,
+    eta(q) = eta_best q / q_best (2 - q / q_best), floored at ``efficiency_min`` so that the power of a
+    point far from the best one stays finite. The study gives no efficiency data: the defaults are those
+    of a mainline oil pump of this size (best point at 1 m3/s, 87 %).
+    """
 
     a0_m: float = Field(554.5, gt=0.0, le=5000.0, description="shut-off head at n = 1 [m]")
     a1_s2_m5: float = Field(200.0, ge=0.0, le=1e5, description="head loss coefficient [m/(m^3/s)^2]")
+    best_efficiency_flow_m3_s: float = Field(
+        1.0, gt=0.0, le=20.0, description="flow of the best efficiency point at n = 1 [m^3/s]"
+    )
+    best_efficiency: float = Field(0.87, gt=0.0, le=1.0, description="pump efficiency at the best point [-]")
+    efficiency_min: float = Field(0.1, gt=0.0, le=1.0, description="floor of the efficiency curve [-]")
+
+    @model_validator(mode="after")
+    def _efficiency_floor(self) -> PumpCurve:
+        if self.efficiency_min > self.best_efficiency:
+            raise ValueError(
+                f"efficiency_min ({self.efficiency_min}) must not exceed best_efficiency ({self.best_efficiency})"
+            )
+        return self
+
+    def efficiency(self, speed: float, flow_m3_s: float) -> float:
+        """Pump efficiency at relative speed n and flow Q. [-]"""
+        if speed <= 0.0:
+            return self.efficiency_min
+        q = flow_m3_s / (speed * self.best_efficiency_flow_m3_s)
+        return max(self.best_efficiency * q * (2.0 - q), self.efficiency_min)
+
+    def in_series(self, count: int) -> PumpCurve:
+        """The curve of ``count`` of these pumps in series: heads add, the flow and the efficiency are each pump's."""
+        return self.model_copy(update={"a0_m": self.a0_m * count, "a1_s2_m5": self.a1_s2_m5 * count})
 
 
 class Station(Frozen):
+    """A pumping station: its position, its pumps, its speed range and suction limit.
+
+    ``pump`` is the station's curve (all its pumps in series together). A station given as
+    ``pump_unit`` (one pump's curve) and ``pumps_in_series`` gets ``pump = pump_unit.in_series(count)``;
+    give one form or the other.
+    """
+
     name: str = Field(min_length=1, max_length=32, pattern=r"^[A-Za-z0-9_-]+$")
     position_km: float = Field(ge=0.0, le=10000.0)
     pump: PumpCurve = PumpCurve()
+    pump_unit: PumpCurve | None = Field(None, description="one pump's curve, with pumps_in_series")
+    pumps_in_series: int = Field(1, ge=1, le=10, description="pumps in series, with pump_unit [-]")
+    drive_efficiency: float = Field(
+        0.96, gt=0.0, le=1.0, description="motor and variable-speed drive efficiency, electric to shaft [-]"
+    )
     speed_min: float = Field(0.5, ge=0.0, le=2.0, description="lowest relative speed of a running station [-]")
     speed_max: float = Field(1.1, gt=0.0, le=2.0, description="highest relative speed [-]")
     suction_pressure_min_bar: float | None = Field(
         None, ge=0.0, le=100.0, description="lowest suction pressure while running [bar]; None: no limit"
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _series_pumps(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        unit = data.get("pump_unit")
+        if unit is None:
+            if data.get("pumps_in_series", 1) != 1:
+                raise ValueError("pumps_in_series needs pump_unit, the curve of one pump")
+            return data
+        if "pump" in data:
+            raise ValueError("give either pump (the station's curve) or pump_unit with pumps_in_series, not both")
+        count = data.get("pumps_in_series", 1)
+        unit_curve = unit if isinstance(unit, PumpCurve) else PumpCurve.model_validate(unit)
+        if isinstance(count, int) and 1 <= count <= 10:
+            return {**data, "pump": unit_curve.in_series(count)}
+        return data
 
     @model_validator(mode="after")
     def _speed_range(self) -> Station:
@@ -102,6 +165,9 @@ class PipelineConfig(Frozen):
     elevation: tuple[ElevationTerm, ...] = (
         ElevationTerm(amplitude_m=20.0, harmonic=1),
         ElevationTerm(amplitude_m=5.0, harmonic=2),
+    )
+    elevation_profile: tuple[tuple[float, float], ...] = Field(
+        (), description="surveyed route profile as (km, m) points from 0 to length_km; replaces elevation"
     )
     inlet_pressure_bar: float = Field(1.0, ge=0.0, le=100.0, description="NPS-1 suction (supply tank) [bar abs]")
     tank_pressure_bar: float = Field(1.5, ge=0.0, le=100.0, description="tank-farm back pressure at x = L [bar abs]")
@@ -134,7 +200,27 @@ class PipelineConfig(Frozen):
         for p in (self.flow_meter_position_km, *self.route_points_km):
             if not 0.0 <= p <= self.length_km:
                 raise ValueError(f"position {p} km lies outside the line [0, {self.length_km}] km")
+        self._check_profile()
         return self
+
+    def _check_profile(self) -> None:
+        prof = self.elevation_profile
+        if not prof:
+            return
+        if "elevation" in self.model_fields_set:
+            raise ValueError("give either elevation (harmonics) or elevation_profile (surveyed points), not both")
+        km = [k for k, _ in prof]
+        if len(prof) < 2:
+            raise ValueError("elevation_profile: at least two (km, m) points are required")
+        if km[0] != 0.0 or abs(km[-1] - self.length_km) > 1e-9:
+            raise ValueError(
+                f"elevation_profile: the points must run from 0 to length_km = {self.length_km} km (got {km[0]} to {km[-1]})"
+            )
+        if any(b <= a for a, b in zip(km, km[1:], strict=False)):
+            raise ValueError(f"elevation_profile: the km values {km} must increase strictly")
+        for k, z in prof:
+            if not -500.0 <= z <= 9000.0:
+                raise ValueError(f"elevation_profile: elevation {z} m at {k} km is outside [-500, 9000] m")
 
     @property
     def length_m(self) -> float:
@@ -158,6 +244,10 @@ class PipelineConfig(Frozen):
         import numpy as np
 
         x = np.asarray(x_m, dtype=float)
+        if self.elevation_profile:
+            km, m = zip(*self.elevation_profile, strict=True)
+            z = np.interp(x, np.asarray(km) * 1e3, np.asarray(m, dtype=float))
+            return float(z) if z.ndim == 0 else z
         z = np.zeros_like(x)
         for term in self.elevation:
             z = z + term.amplitude_m * np.sin(term.harmonic * math.pi * x / self.length_m)
@@ -326,3 +416,20 @@ def load_plant_config(path: Path | str | None = None) -> PlantConfig:
             return PlantConfig()
         path = candidate
     return load_toml_model(PlantConfig, path)
+
+
+def builtin_lines() -> dict[str, Path]:
+    """The lines the project ships, by name: ``study`` (``pipeline.toml``, the study's two-station line) and every
+    ``lines/<name>.toml``."""
+    root = default_config_dir()
+    out = {"study": root / "pipeline.toml"}
+    out.update({f.stem: f for f in sorted((root / "lines").glob("*.toml"))})
+    return out
+
+
+def line_config_path(name: str) -> Path:
+    """The plant configuration file of a built-in line; a :class:`ConfigError` naming the choices otherwise."""
+    lines = builtin_lines()
+    if name not in lines:
+        raise ConfigError(f"line {name!r}: no such built-in line (choose from {', '.join(lines)})")
+    return lines[name]

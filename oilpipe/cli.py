@@ -191,6 +191,7 @@ def _add_optional_commands(sub) -> None:
         ("oilpipe.hil", "hil", "run plant and controller as separate processes on a scenario"),
         ("oilpipe.historian_cli", "historian", "the controller historian: export cycles and events, summarise runs"),
         ("oilpipe.campaign", "campaign", "a randomized scenario campaign: both controllers, judged against the criteria"),
+        ("oilpipe.steady_cli", "steady", "a line's steady operating points and the energy-optimal load split's saving"),
     ):
         try:
             module = import_module(module_name)

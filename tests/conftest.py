@@ -44,6 +44,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     # --- unit: pure numerics and logic, in-process
     "test_config": (UNIT,),                    # config and scenario files, validation messages
     "test_hydraulics": (UNIT,),                # friction, pumps, profiles against independent numbers
+    "test_steady_n_stations": (UNIT,),         # steady states and load splits of 1-5 station lines
     "test_kalman": (UNIT,),                    # Kalman filter, NIS monitor
     "test_rls": (UNIT,),                       # recursive least squares
     "test_metrics": (UNIT,),                   # metric functions on synthetic signals

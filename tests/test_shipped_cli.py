@@ -227,3 +227,29 @@ def test_a_swallowed_interrupt_still_stops_a_long_computation(monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         hook(2, 10)
     assert seen == [1] and cliutil.terminated_by() == signal.SIGTERM
+
+
+def test_steady_states_of_the_five_station_line(tmp_path):
+    """`oilpipe steady` on the shipped longer line: every rule's points, and the energy split never worse."""
+    out = tmp_path / "steady.json"
+    proc = oilpipe("steady", "--line", "trunk-520", "--flows", "3", "--json", str(out), timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "line: 5 stations (HPS1 at 0 km, PS2 at 110 km" in proc.stdout
+    assert "mean over the range:" in proc.stdout
+    table = json.loads(out.read_text())
+    assert [s["name"] for s in table["stations"]] == ["HPS1", "PS2", "PS3", "PS4", "PS5"]
+    lo, hi = table["flow_range_m3_s"]
+    assert lo < hi
+    for pt in table["points"]:
+        assert lo < pt["flow_m3_s"] < hi
+        rules = pt["rules"]
+        assert all(r["feasible"] for r in rules.values())
+        assert rules["energy"]["total_power_kw"] <= min(r["total_power_kw"] for r in rules.values()) + 1e-6
+        assert pt["energy_saving_kw"] == pytest.approx(
+            rules["centre"]["total_power_kw"] - rules["energy"]["total_power_kw"])
+    assert table["mean_energy_saving_kw"] > 0.0
+
+
+def test_steady_names_a_bad_line_and_a_bad_option():
+    assert "no such built-in line (choose from study, trunk-520)" in one_error_line(oilpipe("steady", "--line", "nope"))
+    assert "--viscosity = 1.0: outside the allowed range" in one_error_line(oilpipe("steady", "--viscosity", "1.0"))

@@ -49,6 +49,8 @@ class Line:
         grid = np.linspace(0.0, p.length_m, n + 1)
         # Stations, route points and the meter get their own nodes so their pressures are exact.
         extra = [s.position_km * 1e3 for s in p.stations] + [r * 1e3 for r in p.route_points_km]
+        # A surveyed profile's points too: its crests are where the line pressure is lowest.
+        extra += [km * 1e3 for km, _ in p.elevation_profile]
         grid = np.unique(np.concatenate([grid, np.asarray(extra, dtype=float)]))
         object.__setattr__(self, "x_m", grid)
         object.__setattr__(self, "z_m", np.asarray(p.elevation_m(grid), dtype=float))

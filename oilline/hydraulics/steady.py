@@ -1,33 +1,37 @@
 """Steady states of the lumped line: speeds -> flow, and flow -> speeds under the limits.
 
-The load split between two stations in series is not free: NPS-2 suction
-(and the line upstream of it) set a floor on what NPS-1 must deliver, the
-speed range of NPS-2 and both stations' pressure limits set ceilings. The
-feasible band of NPS-1's pressure rise is computed exactly here, and a rule
-picks a point in it (see ``physics-check.md``, consequence 2).
+The load split among stations in series is not free: each station's suction
+(and the line upstream of it) sets a floor on what the stations before it
+must deliver, the speed ranges and pressure limits set ceilings. The
+feasible set of the stations' rises is computed exactly
+(``oilline.hydraulics.split``), and a rule picks a point in it (see
+docs/physics.md).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
 
 from oilline.hydraulics.line import BAR, Line, driving_pressure_pa, pressure_profile
-from oilline.hydraulics.pump import speed_for_pressure_rise, station_pressure_rise_pa
+from oilline.hydraulics.pump import speed_for_pressure_rise
+from oilline.hydraulics.split import (
+    SplitRule,
+    choose_split,
+    largest_margin_pa,
+    rise_set,
+    station_power_w,
+)
 
 __all__ = [
     "SplitRule",
     "SteadyPoint",
     "steady_flow",
-    "rise_band_pa",
     "steady_point_for_flow",
     "feasible_flow_range",
     "max_feasible_flow",
     "bisect",
 ]
-
-SplitRule = Literal["centre", "upstream", "downstream"]
 
 
 def bisect(fn, lo: float, hi: float, tol: float = 1e-12, max_iter: int = 200) -> float:
@@ -98,72 +102,23 @@ class SteadyPoint:
 
     flow_m3_s: float
     viscosity_m2_s: float
-    speeds: tuple[float, float]
-    rises_bar: tuple[float, float]
-    nps1_rise_band_bar: tuple[float, float]
+    speeds: tuple[float, ...]
+    rises_bar: tuple[float, ...]
     suction_bar: tuple[float, ...]
     discharge_bar: tuple[float, ...]
     min_line_bar: float
     feasible: bool
+    margin_bar: float
+    """Smallest margin of the split to any limit it can move (negative: no split meets every limit)."""
     binding: str
-    """Which limit bounds the band from below and from above, for reports."""
+    """Which limits bound the split, for reports."""
+    power_kw: tuple[float, ...]
+    """Each station's electric power (pump and drive efficiency). [kW]"""
 
-
-def _require_two(line: Line) -> None:
-    if len(line.pipeline.stations) != 2:
-        raise ValueError("the load split is defined for a line with exactly two stations")
-
-
-def rise_band_pa(
-    line: Line, flow_m3_s: float, viscosity_m2_s: float, suction_margin_bar: float = 0.0
-) -> tuple[float, float, float, str]:
-    """Feasible band [lo, hi] of NPS-1's pressure rise at a steady flow, and the total rise needed.
-
-    Returns ``(lo, hi, total, binding)``; the band is empty (lo > hi) when no
-    split meets every limit at this flow. [Pa]
-    """
-    _require_two(line)
-    p = line.pipeline
-    lim = line.limits
-    rho = p.density_kg_m3
-    s1, s2 = p.stations
-    grad = line.friction_gradient_pa_m(flow_m3_s, viscosity_m2_s)
-    total = grad * p.length_m + line.static_back_pressure_pa
-    p_in = p.inlet_pressure_bar * BAR
-    i2 = line.station_index[1]
-    x, z = line.x_m, line.z_m
-    # Pressure on segment 1 is p_in + r1 - grad x - rho g (z - z0): each node gives a floor on r1.
-    seg1 = slice(0, i2)
-    need_seg1 = lim.line_pressure_min_bar * BAR - p_in + grad * x[seg1] + line.rho_g * (z[seg1] - z[0])
-    mask1 = line.p_min_mask[seg1]
-    lows = {"line P_min upstream of NPS-2": float(need_seg1[mask1].max()) if mask1.any() else -math.inf}
-    drop1 = grad * x[i2] + line.rho_g * (z[i2] - z[0])
-    if s2.suction_pressure_min_bar is not None:
-        lows["NPS-2 suction"] = (s2.suction_pressure_min_bar + suction_margin_bar) * BAR - p_in + drop1
-    rmin = [station_pressure_rise_pa(s.speed_min, flow_m3_s, s.pump, rho) for s in (s1, s2)]
-    rmax = [station_pressure_rise_pa(s.speed_max, flow_m3_s, s.pump, rho) for s in (s1, s2)]
-    dp_max = lim.station_dp_max_mpa * 1e6
-    lows["NPS-1 speed min"] = rmin[0]
-    lows["NPS-2 speed max"] = total - rmax[1]
-    lows["NPS-2 dP max"] = total - dp_max
-    highs = {
-        "NPS-1 speed max": rmax[0],
-        "NPS-1 dP max": dp_max,
-        "NPS-1 P_max": lim.pressure_max_bar * BAR - p_in,
-        "NPS-2 speed min": total - rmin[1],
-    }
-    lo_name = max(lows, key=lows.__getitem__)
-    hi_name = min(highs, key=highs.__getitem__)
-    lo, hi = float(lows[lo_name]), float(highs[hi_name])
-    # Split-independent limits: NPS-2 discharge and segment 2 depend on the flow alone.
-    seg2 = slice(i2, None)
-    p_seg2 = p.tank_pressure_bar * BAR + grad * (p.length_m - x[seg2]) + line.rho_g * (z[-1] - z[seg2])
-    mask2 = line.p_min_mask[seg2]
-    if p_seg2[0] > lim.pressure_max_bar * BAR:
-        hi, hi_name = -math.inf, "NPS-2 P_max"
-    if mask2.any() and p_seg2[mask2].min() < lim.line_pressure_min_bar * BAR:
-        hi, hi_name = -math.inf, "line P_min downstream of NPS-2"
-    return lo, hi, float(total), f"{lo_name} / {hi_name}"
+    @property
+    def specific_energy_kwh_m3(self) -> float:
+        """Electric energy per cubic metre delivered. [kWh/m^3]"""
+        return sum(self.power_kw) / (self.flow_m3_s * 3600.0) if self.flow_m3_s > 0.0 else math.nan
 
 
 def steady_point_for_flow(
@@ -173,61 +128,59 @@ def steady_point_for_flow(
     rule: SplitRule = "centre",
     suction_margin_bar: float = 0.5,
 ) -> SteadyPoint:
-    """Speeds that hold a steady flow, split between the stations by ``rule`` inside the feasible band.
+    """Speeds that hold a steady flow, split between the stations by ``rule`` inside the feasible set.
 
-    ``centre`` takes the middle of the band (largest margin to both ends),
-    ``upstream`` loads NPS-1 as far as allowed, ``downstream`` NPS-2. If the
-    band is empty, the point is marked infeasible and the nearest split is
-    returned (clipped to the speed range), so callers can still report it.
+    ``centre`` takes the largest margin to every limit, ``upstream`` loads the
+    head station first, ``downstream`` the tail station, ``energy`` the least
+    electric power (``oilline.hydraulics.split``). If no split meets every
+    limit, the point is marked infeasible and the nearest split is returned
+    (clipped to the speed range), so callers can still report it.
     """
     p = line.pipeline
     rho = p.density_kg_m3
-    lo, hi, total, binding = rise_band_pa(line, flow_m3_s, viscosity_m2_s, suction_margin_bar)
-    feasible = bool(lo <= hi)
-    if feasible:
-        r1 = {"centre": 0.5 * (lo + hi), "upstream": hi, "downstream": lo}[rule]
-    else:
-        r1 = lo if math.isfinite(lo) else 0.5 * total
-    r2 = total - r1
-    s1, s2 = p.stations
-    n1 = speed_for_pressure_rise(r1, flow_m3_s, s1.pump, rho)
-    n2 = speed_for_pressure_rise(r2, flow_m3_s, s2.pump, rho)
-    n1 = min(max(n1, s1.speed_min), s1.speed_max)
-    n2 = min(max(n2, s2.speed_min), s2.speed_max)
-    prof = pressure_profile(line, flow_m3_s, 0.0, (n1, n2), viscosity_m2_s)
+    rs = rise_set(line, flow_m3_s, viscosity_m2_s, suction_margin_bar)
+    split = choose_split(line, rs, rule)
+    speeds = tuple(
+        min(max(speed_for_pressure_rise(r, flow_m3_s, s.pump, rho), s.speed_min), s.speed_max)
+        for r, s in zip(split.rises_pa, p.stations, strict=True)
+    )
+    prof = pressure_profile(line, flow_m3_s, 0.0, speeds, viscosity_m2_s)
     return SteadyPoint(
         flow_m3_s=flow_m3_s,
         viscosity_m2_s=viscosity_m2_s,
-        speeds=(n1, n2),
-        rises_bar=(float(r1 / BAR), float(r2 / BAR)),
-        nps1_rise_band_bar=(lo / BAR, hi / BAR),
+        speeds=speeds,
+        rises_bar=tuple(float(r / BAR) for r in split.rises_pa),
         suction_bar=prof.suction_bar,
         discharge_bar=prof.discharge_bar,
         min_line_bar=prof.min_line_bar,
-        feasible=feasible,
-        binding=binding,
+        feasible=split.feasible,
+        margin_bar=split.margin_pa / BAR,
+        binding=split.binding,
+        power_kw=tuple(
+            station_power_w(s, r, flow_m3_s, rho) / 1e3 for r, s in zip(split.rises_pa, p.stations, strict=True)
+        ),
     )
 
 
 def _band_margin_pa(line: Line, flow_m3_s: float, viscosity_m2_s: float, suction_margin_bar: float) -> float:
-    lo, hi, _, _ = rise_band_pa(line, flow_m3_s, viscosity_m2_s, suction_margin_bar)
-    width = hi - lo
+    """Twice the largest smallest margin of any split (the band's width with two stations); -1e12 if a fixed row breaks."""
+    width = 2.0 * largest_margin_pa(rise_set(line, flow_m3_s, viscosity_m2_s, suction_margin_bar))
     return width if math.isfinite(width) else -1e12
 
 
 def feasible_flow_range(
     line: Line, viscosity_m2_s: float, suction_margin_bar: float = 0.5, q_max: float = 3.0, samples: int = 300
 ) -> tuple[float, float]:
-    """Lowest and highest steady flow that both stations running can hold within every limit. [m^3/s]
+    """Lowest and highest steady flow that every station running can hold within every limit. [m^3/s]
 
-    Below the range NPS-2 at its minimum speed already adds too much (or the
-    delivery section falls under P_min); above it a speed or pressure ceiling
-    binds. Raises ``ValueError`` when no flow is feasible.
+    Below the range a downstream station at its minimum speed already adds too
+    much (or the delivery section falls under P_min); above it a speed or
+    pressure ceiling binds. Raises ``ValueError`` when no flow is feasible.
     """
     grid = [q_max * (i + 1) / samples for i in range(samples)]
     ok = [q for q in grid if _band_margin_pa(line, q, viscosity_m2_s, suction_margin_bar) >= 0.0]
     if not ok:
-        raise ValueError("no steady flow meets every limit with both stations running")
+        raise ValueError("no steady flow meets every limit with every station running")
     step = q_max / samples
     fn = lambda q: _band_margin_pa(line, q, viscosity_m2_s, suction_margin_bar)  # noqa: E731
     lo = ok[0] if ok[0] <= step else bisect(fn, ok[0], ok[0] - step, tol=1e-9)
