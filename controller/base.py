@@ -31,11 +31,16 @@ class ProcessValues:
     suction_bar: tuple[float, ...]
     discharge_bar: tuple[float, ...]
     route_pressure_bar: tuple[float, ...] = ()
-    running: tuple[bool, ...] = (True, True)
+    running: tuple[bool, ...] = ()
+    """Which stations run, one per station; empty: every station runs."""
     bad: frozenset[str] = frozenset()
     """Names of the signals that failed validation this cycle and have no substitute (tag names)."""
     substituted: frozenset[str] = frozenset()
     """Signals that failed validation and carry the reconciled value the other transmitters give."""
+
+    def __post_init__(self) -> None:
+        if not self.running:
+            object.__setattr__(self, "running", (True,) * len(self.speeds))
 
     @property
     def flow_ok(self) -> bool:

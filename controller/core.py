@@ -118,8 +118,9 @@ class ControlCore:
         self._last_in_command: OperatingController | None = None
         self.modes = ModeMachine()
         self.op = _OperatorState(setpoint_m3_s=setpoint_m3_s)
-        self.applied: tuple[float, ...] = (0.0, 0.0)
-        self.run: tuple[bool, ...] = (False, False)
+        count = len(plant.pipeline.stations)
+        self.applied: tuple[float, ...] = (0.0,) * count
+        self.run: tuple[bool, ...] = (False,) * count
         self._plan: SpeedPlan | None = None
         self._plan_t0 = 0.0
         self._healthy = 0
@@ -149,7 +150,7 @@ class ControlCore:
             self._plan = startup_plan(self.split, self.op.setpoint_m3_s, self.startup_s, self.settings.startup,
                                       head_alone=self.planner.map if head_alone else None)
             self._plan_t0 = t_s
-            self.run = (True, False)
+            self.run = (True,) + (False,) * (len(self.run) - 1)
         elif command == "stop":
             self._begin_stop(t_s)
         elif command == "manual":
@@ -443,7 +444,7 @@ class ControlCore:
             if self._plan is None:
                 raise RuntimeError(f"{mode} without a speed plan")
             tau = t_s - self._plan_t0
-            planned: tuple[bool, ...] = (True, self._plan.nps2_running(tau))
+            planned: tuple[bool, ...] = self._plan.running(tau)
             if mode == Mode.STOPPING:
                 planned = tuple(p and was for p, was in zip(planned, self._stop_running, strict=True))
             self.run = tuple(r and k not in self.lost for k, r in enumerate(planned))

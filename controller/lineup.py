@@ -14,10 +14,14 @@ above its minimum (with a margin), and the line within [P_min, P_max] on
 the route. One running station has a single rise, two have one free rise
 (their sum is fixed): both checks are intervals, vectorised over the flow
 grid, and take microseconds, so a range is computed inside a cycle even at
-60x real time. Three or more are a linear program in the rises (HiGHS,
-``scipy.optimize.linprog``); its optimum, the split with the largest
-margin to its nearest limit, is also the split the line-up map hands the
-PID.
+60x real time. With three or more, every limit still bounds one prefix sum
+of the rises (the stations are in series) or one rise, so the reachable
+values of each prefix sum are an interval carried from the head station to
+the last (``_chain_feasible``): exact, vectorised over the flows, and the
+same set as the linear program's (a test checks it). The split the line-up
+map hands the PID is the linear program's optimum (HiGHS,
+``scipy.optimize.linprog``), the split with the largest margin to its
+nearest limit.
 
 Computed per 5 % of viscosity and cached in the process.
 """
@@ -110,6 +114,7 @@ class LineupAnalysis:
         self.range_cache = self._cache
         self.map_cache: dict[tuple[Lineup, int, int], tuple[NDArray, NDArray]] = shared["maps"]
         self._rows_cache: dict[Lineup, tuple[NDArray, NDArray, NDArray]] = {}
+        self._chain_cache: dict[Lineup, tuple[NDArray, ...]] = {}
 
     def lineups(self) -> list[Lineup]:
         """Every non-empty line-up, the full one first, then by size."""
@@ -323,9 +328,8 @@ class LineupAnalysis:
 
             def feasible(x: float) -> bool:
                 return bool(self._pair_feasible(lineup, np.array([x]), nu)[0])
-        else:
-            # The LP is the costly part: a coarse scan (every 10th grid flow) finds the feasible run, and
-            # bisection finds its ends.
+        elif len(lineup) == 2:
+            # bench/bench_lineup.py: the linear program, a coarse scan (every 10th grid flow) and bisection.
             step = 10
             coarse = q[::step]
             ok_c = np.array([self._solve(lineup, float(x), nu) is not None for x in coarse])
@@ -335,6 +339,11 @@ class LineupAnalysis:
 
             def feasible(x: float) -> bool:
                 return self._solve(lineup, x, nu) is not None
+        else:
+            ok = self._chain_feasible(lineup, q, nu)
+
+            def feasible(x: float) -> bool:
+                return bool(self._chain_feasible(lineup, np.array([x]), nu)[0])
         idx = np.flatnonzero(ok)
         if len(idx) == 0:
             return None
@@ -345,6 +354,70 @@ class LineupAnalysis:
         lo = q[first] if first - step < 0 else _edge(feasible, q[first - step], q[first])
         hi = q[last] if last + step >= len(q) else _edge(feasible, q[last + step], q[last])
         return LineupRange(lineup, lineup_name(self.names, lineup), float(lo), float(hi))
+
+    def _chain(self, lineup: Lineup) -> tuple[NDArray, ...]:
+        """What each row of ``_rows`` bounds: the running stations are in series, so every row is a bound on one
+        prefix sum of the rises, S_l = r_0 + ... + r_(l-1) (``prefix`` l >= 1, ``sign`` +1 upper, -1 lower), on
+        one station's rise (``station`` j > 0, an upper bound), or on nothing (``prefix`` 0: a constant check); and
+        the one node whose rise-free pressure it reads (``weight`` times it; 0 for none), with its constant."""
+        key = tuple(lineup)
+        if key in self._chain_cache:
+            return self._chain_cache[key]
+        A, S, const = self._rows(lineup)
+        node = np.argmax(np.abs(S), axis=1)
+        weight = S[np.arange(len(S)), node]
+        if np.any(np.count_nonzero(S, axis=1) > 1):
+            raise ValueError(f"a row of line-up {lineup} reads more than one node")
+        prefix = np.full(len(A), -1)
+        sign = np.zeros(len(A))
+        station = np.full(len(A), -1)
+        for i, a in enumerate(A):
+            nz = np.flatnonzero(a)
+            if len(nz) == 0:
+                prefix[i] = 0
+            elif len(nz) == 1 and a[nz[0]] > 0 and nz[0] > 0:
+                station[i] = nz[0]
+            elif np.array_equal(nz, np.arange(len(nz))) and np.all(a[nz] == a[0]):
+                prefix[i], sign[i] = len(nz), float(np.sign(a[0]))
+            else:  # not a chain: never built by _rows
+                raise ValueError(f"row {i} of line-up {lineup} is not a bound on a prefix of the rises")
+        out = (prefix, sign, station, node, weight, const)
+        self._chain_cache[key] = out
+        return out
+
+    def _chain_feasible(self, lineup: Lineup, q: NDArray, nu: float) -> NDArray[np.bool_]:
+        """Any number of running stations, every flow of ``q`` at once, without a solver.
+
+        The rows bound prefix sums of the rises (``_chain``), each rise lies in its station's interval, and the
+        last prefix sum is the balance's total: the reachable values of each prefix sum are an interval, carried
+        forward (add the next station's interval, cut by that prefix's bounds). Feasible where every interval is
+        non-empty and the last one holds the total: the same set as the linear program's (margin >= 0)."""
+        base, total = self._base_bar(q, nu)
+        prefix, sign, station, node, weight, const = self._chain(lineup)
+        b = const[:, None] + weight[:, None] * base[node]  # rows x flows: each row reads at most one node
+        m = len(lineup)
+        ok = (q > 0.0) & np.all(b[prefix == 0] >= -1e-9, axis=0)
+        lo_r = np.empty((m, len(q)))
+        hi_r = np.empty((m, len(q)))
+        for j, k in enumerate(lineup):
+            c = self._curves[k]
+            scale = self._rho_g / BAR
+            lo_r[j] = np.maximum(c.a0_m * self._n_min[k] ** 2 - c.a1_s2_m5 * q * q, 0.0) * scale
+            hi_r[j] = np.maximum(c.a0_m * self._n_max[k] ** 2 - c.a1_s2_m5 * q * q, 0.0) * scale
+            rows = station == j
+            if rows.any():
+                hi_r[j] = np.minimum(hi_r[j], b[rows].min(axis=0))
+        lo_s = np.zeros(len(q))
+        hi_s = np.zeros(len(q))
+        for length in range(1, m + 1):
+            lo_s, hi_s = lo_s + lo_r[length - 1], hi_s + hi_r[length - 1]
+            up, down = (prefix == length) & (sign > 0), (prefix == length) & (sign < 0)
+            if up.any():
+                hi_s = np.minimum(hi_s, b[up].min(axis=0))
+            if down.any():
+                lo_s = np.maximum(lo_s, (-b[down]).max(axis=0))
+            ok &= lo_s <= hi_s + 1e-9
+        return ok & (lo_s <= total + 1e-9) & (total <= hi_s + 1e-9)
 
     def _single_feasible(self, k: int, q: NDArray, nu: float) -> NDArray[np.bool_]:
         """One running station: its rise is the whole balance; every limit checked on the flow grid."""

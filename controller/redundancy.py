@@ -36,7 +36,9 @@ estimate from the others) and re-admitted once its prediction residual has
 been small for ``readmit_cycles``. The noise of each transmitter is
 estimated online (bounded), so a noisier instrument than the datasheet's
 does not raise false alarms. Detection only runs while the model holds:
-enough redundancy to determine the line, and (where pressure waves
+enough redundancy to determine the line, a line that flows (at rest the
+check valves hold the column, and a stopped station's discharge is not its
+suction plus a rise), and (where pressure waves
 matter, ``steady_window_s``) a quiet line; a transmitter that reads the
 atmospheric floor sits in a slack section the rigid column does not
 describe, and is left out of the fit.
@@ -418,10 +420,15 @@ class Reconciler:
             if t in z_fit:
                 continue
             i = model.index[t]
-            z_out[t] = (v - all_pred[i]) / math.sqrt(self._sigma(i) ** 2 + pred_var[i])
+            # At the floor where the full-line model predicts the floor or less: a slack section, as read.
+            pred = max(float(all_pred[i]), self._floor_bar) if t in slack else float(all_pred[i])
+            z_out[t] = (v - pred) / math.sqrt(self._sigma(i) ** 2 + pred_var[i])
         redundancy = len(rows) + len(self._prior_y) - model.n_unknowns
-        steady = self._steady(speeds, running, self._median_flow(ok_value, usable, speeds, running), t_s)
-        detecting = bool(detect and steady and determinate and redundancy >= 2)
+        median_flow = self._median_flow(ok_value, usable, speeds, running)
+        steady = self._steady(speeds, running, median_flow, t_s)
+        # At rest the check valves hold the column: a station's discharge is not its suction plus its rise.
+        flowing = not median_flow < s.flowing_min_m3_s
+        detecting = bool(detect and steady and flowing and determinate and redundancy >= 2)
 
         rejected: set[str] = set()
         for t in candidates:

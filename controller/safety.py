@@ -75,7 +75,7 @@ def clamp_speeds(
     proposed: Sequence[float],
     previous: Sequence[float],
     limits: SpeedLimits,
-    running: Sequence[bool] = (True, True),
+    running: Sequence[bool] | None = None,
     allow_below_min: bool = False,
     flow_m3_s: float | None = None,
     suction_bar: Sequence[float] | None = None,
@@ -83,11 +83,13 @@ def clamp_speeds(
     """Speeds that respect every limit, as close to ``proposed`` as the limits allow.
 
     A non-finite proposal is replaced by the previous speed. A station that is
-    not running gets 0. ``allow_below_min`` lets start-up and stop ramps pass
+    not running gets 0 (``running`` None: every station runs). ``allow_below_min`` lets start-up and stop ramps pass
     through the range below the running minimum. With the measured flow and
     suction pressures, the pressure override caps each speed at its dP and
     P_max ceiling (it may only lower a speed, never raise one).
     """
+    if running is None:
+        running = (True,) * len(proposed)
     ceilings = list(limits.speed_max)
     if flow_m3_s is not None and suction_bar is not None and math.isfinite(flow_m3_s):
         if all(math.isfinite(v) for v in suction_bar):

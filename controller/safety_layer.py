@@ -166,6 +166,7 @@ class SafetyLayer:
             (f"{nm} discharge rate down", "now", None) for nm in self.names]
         self._accel = 0.0
         self._last_flow: float | None = None
+        self._expected_discharge: NDArray | None = None
         self.last: SafetyDecision | None = None
 
     # ---------------------------------------------------------------- the line state
@@ -263,9 +264,13 @@ class SafetyLayer:
                 kinds.append(4)
                 labels.append((f"line <= {lim.pressure_max_bar:g} bar", when, float(self.x_km[i])))
                 if when == "now":
+                    # The command's own step and what the line does by itself share the limit: a surge that
+                    # already uses it leaves no room to add to it (the held speeds stay allowed).
+                    up = np.maximum(state.surge_bar, 0.0)
+                    down = np.maximum(-state.surge_bar, 0.0)
                     step = discharge - state.discharge
-                    gs += [np.where(rate_off, -np.inf, step - self._max_dp_step_bar),
-                           np.where(rate_off, -np.inf, -step - self._max_dp_step_bar)]
+                    gs += [np.where(rate_off, -np.inf, step + up - self._max_dp_step_bar),
+                           np.where(rate_off, -np.inf, -step + down - self._max_dp_step_bar)]
                     js += [j_dis, -j_dis]
                     kinds += [5] * (2 * self.n)
                     labels += self._rate_labels
@@ -299,8 +304,11 @@ class SafetyLayer:
             if line is None:
                 raise RuntimeError("no line state")
             state = self._state(line, on, phase)
+            self._expected_discharge = None
             decision = self._decide(prop, boxed, prev, lo, hi, state)
+            self._expected_discharge = self._expected(decision.speeds, state)
         except Exception as exc:  # the last word must never raise: hold what is applied, clamped
+            self._expected_discharge = None
             log.exception("safety layer failed; holding the applied speeds")
             held = tuple(float(v) for v in np.clip(prev, lo, hi))
             decision = SafetyDecision(held, True, (), math.nan, True, f"safety layer fault: {exc}")
@@ -334,9 +342,24 @@ class SafetyLayer:
         line_min = {"operation": lim.line_pressure_min_bar, "starting": lim.line_pressure_min_transient_bar,
                     "stopping": None}[phase]
         offsets = (0.0,) if not degraded else (-0.05, 0.05)
+        surge = np.zeros(self.n)
+        if self._expected_discharge is not None:
+            band = self.settings.pressure_surge_deadband_bar
+            off = discharge - self._expected_discharge
+            surge = np.where(np.isfinite(off), np.sign(off) * np.maximum(np.abs(off) - band, 0.0), 0.0)
         return _State(flow=q, speeds0=speeds0, actual_on=actual_on, command_on=on, suction=suction,
                       discharge=discharge, profile=profile, drive_bar=drive, friction_slope_bar=slope,
-                      line_minimum_bar=line_min, degraded=degraded, flow_offsets=offsets)
+                      line_minimum_bar=line_min, degraded=degraded, flow_offsets=offsets, surge_bar=surge)
+
+    def _expected(self, speeds: Sequence[float], state: _State) -> NDArray:
+        """The discharges the command leads to by the next cycle, at today's flow (the rigid column's step). [bar]"""
+        n = np.array([float(v) for v in speeds])
+        both = state.command_on & state.actual_on
+        base, _, _ = self._rises(state.speeds0, state.flow, both)
+        r, _, _ = self._rises(n, state.flow, both)
+        # A station that runs without a command to (a trip running down, a stop) or waits for its start is the
+        # line's own doing: its change is what the surge measures.
+        return np.where(both, state.discharge + self._c_discharge @ (r - base), np.nan)
 
     def _pinned(self, line: LineView) -> tuple[dict[str, float], bool]:
         """Each pressure tag's value: the validated reading (or its substitute), else the model's estimate.
@@ -476,6 +499,9 @@ class _State:
     line_minimum_bar: float | None
     degraded: bool
     flow_offsets: tuple[float, ...]
+    surge_bar: NDArray
+    """Each discharge's change since the last cycle that the last command does not explain (a trip, a
+    station that stops), beyond the dead band; it takes its share of the rate limit. [bar per cycle]"""
 
 
 def _response_gain(b_q: float, inertance: float, horizon_s: float) -> float:

@@ -69,7 +69,11 @@ class StartupSettings(Frozen):
 
 
 class SplitSettings(Frozen):
-    rule: Literal["centre", "upstream", "downstream"] = "centre"
+    rule: Literal["centre", "upstream", "downstream", "energy"] = Field(
+        "centre", description="how the running stations share the rise: the centre of the feasible set, the most "
+                              "on the upstream or the downstream stations, or the least electric power "
+                              "(oilline.hydraulics.split)",
+    )
     suction_margin_bar: float = Field(0.5, ge=0.0, le=20.0, description="margin above the NPS-2 suction limit [bar]")
 
 
@@ -139,6 +143,12 @@ class RedundancySettings(Frozen):
                     "acoustic travel times 2 L / c); 0: every cycle (the rigid column holds) [s]",
     )
     steady_speed_band: float = Field(0.01, ge=0.0, le=2.0, description="see steady_window_s [-]")
+    flowing_min_m3_s: float = Field(
+        0.02, ge=0.0, le=10.0,
+        description="judge the transmitters only while the line flows at least this much: at rest the check "
+                    "valves hold the column, and a station's discharge is not its suction plus its pump's rise "
+                    "[m^3/s]",
+    )
     steady_flow_band_m3_s: float = Field(
         0.01, ge=0.0, le=10.0, description="... nor the reconciled flow more than this (a disturbance) [m^3/s]"
     )
@@ -199,6 +209,12 @@ class SafetySettings(Frozen):
     )
     prediction_horizon_s: float = Field(
         30.0, ge=0.0, le=3600.0, description="a command must hold every limit now and over this horizon [s]"
+    )
+    pressure_surge_deadband_bar: float = Field(
+        0.1, ge=0.0, le=100.0,
+        description="a discharge's change in one cycle beyond what the last command explains, less this, takes "
+                    "its share of the pressure-rate limit (a trip elsewhere on the line: no speed may add to "
+                    "its surge) [bar]",
     )
     pressure_rate_share: float = Field(
         0.9, gt=0.0, le=1.0,

@@ -122,6 +122,11 @@ class Station(Frozen):
     drive_efficiency: float = Field(
         0.96, gt=0.0, le=1.0, description="motor and variable-speed drive efficiency, electric to shaft [-]"
     )
+    local_safe_speed: float | None = Field(
+        None, ge=0.0, le=2.0,
+        description="local mode: the speed the station PLC ramps to without a supervisor [-]; None: computed from "
+        "the line (the centre split at the middle of the feasible flow range, design viscosity)",
+    )
     speed_min: float = Field(0.5, ge=0.0, le=2.0, description="lowest relative speed of a running station [-]")
     speed_max: float = Field(1.1, gt=0.0, le=2.0, description="highest relative speed [-]")
     suction_pressure_min_bar: float | None = Field(
@@ -152,6 +157,11 @@ class Station(Frozen):
             raise ValueError(
                 f"speed_min ({self.speed_min}) must be below speed_max ({self.speed_max})"
             )
+        v = self.local_safe_speed
+        if v is not None and not self.speed_min <= v <= self.speed_max:
+            raise ValueError(
+                f"local_safe_speed = {v}: outside the station's speed range [{self.speed_min}, {self.speed_max}]"
+            )
         return self
 
 
@@ -173,8 +183,8 @@ class PipelineConfig(Frozen):
     tank_pressure_bar: float = Field(1.5, ge=0.0, le=100.0, description="tank-farm back pressure at x = L [bar abs]")
     atmospheric_pressure_bar: float = Field(1.0, ge=0.0, le=2.0, description="floor of the computed profile [bar abs]")
     stations: tuple[Station, ...] = (
-        Station(name="NPS1", position_km=0.0),
-        Station(name="NPS2", position_km=100.0, suction_pressure_min_bar=8.0),
+        Station(name="NPS1", position_km=0.0, local_safe_speed=0.85),
+        Station(name="NPS2", position_km=100.0, suction_pressure_min_bar=8.0, local_safe_speed=0.5),
     )
     flow_meter_position_km: float = Field(200.0, ge=0.0, le=10000.0)
     route_points_km: tuple[float, ...] = Field(

@@ -31,7 +31,14 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from oilline.config import ConfigError, Frozen, default_config_dir, load_toml_model
+from oilline.config import (
+    ConfigError,
+    Frozen,
+    PlantConfig,
+    default_config_dir,
+    load_plant_config,
+    load_toml_model,
+)
 
 __all__ = [
     "SetpointStep",
@@ -50,6 +57,7 @@ __all__ = [
     "FAULT_KINDS",
     "builtin_scenarios",
     "load_scenario",
+    "scenario_plant_config",
     "step_value",
 ]
 
@@ -188,6 +196,10 @@ class Scenario(Frozen):
     controller_config: str | None = Field(
         None, description="controller TOML designed for this scenario's plant (relative to config/); None: the default"
     )
+    plant_config: str | None = Field(
+        None, description="the line this scenario runs on: a plant TOML relative to config/ (lines/trunk-520.toml, "
+                          "for instance); None: config/pipeline.toml, the study's line"
+    )
     startup_s: float = Field(
         1800.0, ge=0.0, description="pressurisation: the start-up ramp reaches the operating point by then [s]"
     )
@@ -226,6 +238,17 @@ class Scenario(Frozen):
     def operation_start_s(self) -> float:
         """Start of the operating phase, from which the error integrals count. [s]"""
         return self.startup_s if self.start_from_rest else 0.0
+
+
+def scenario_plant_config(scenario: Scenario, override: str | Path | None = None) -> PlantConfig:
+    """The plant config a scenario runs on: ``override`` (a path), else the scenario's own line, else the default."""
+    if override is not None:
+        path: Path | None = Path(override)
+    elif scenario.plant_config is not None:
+        path = default_config_dir() / scenario.plant_config
+    else:
+        path = None
+    return load_plant_config(path)
 
 
 def step_value(schedule: list[tuple[float, float]], t_s: float) -> float:

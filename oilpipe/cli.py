@@ -47,16 +47,18 @@ def version() -> str:
 def _cmd_study(args: argparse.Namespace) -> int:
     from controller.registry import CONTROLLER_NAMES
     from controller.settings import load_controller_settings
-    from oilline.config import default_config_dir, load_plant_config
-    from oilline.scenarios import load_scenario
+    from oilline.config import default_config_dir
+    from oilline.scenarios import load_scenario, scenario_plant_config
     from oilpipe.study import run_scenario, terminal_progress, write_outputs
 
     scenario = load_scenario(args.scenario)
-    plant = load_plant_config(args.config)
+    plant = scenario_plant_config(scenario, args.config)
     ctl_path = args.controller_config
     if ctl_path is None and scenario.controller_config is not None:
         ctl_path = default_config_dir() / scenario.controller_config
     settings = load_controller_settings(ctl_path)
+    if args.split_rule is not None:
+        settings = settings.model_copy(update={"split": settings.split.model_copy(update={"rule": args.split_rule})})
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     unknown = [c for c in names if c not in CONTROLLER_NAMES]
     if unknown or not names:
@@ -86,7 +88,8 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
         raise ConfigError(f"no built-in scenarios in {scenarios_dir()} (OILPIPE_CONFIG_DIR or the package's defaults)")
     for name in names:
         sc = load_scenario(name)
-        print(f"{name:24s} {sc.duration_s / 60:6.0f} min  {sc.plant_model:6s}  {sc.description}")
+        line = Path(sc.plant_config).stem if sc.plant_config else "study"
+        print(f"{name:24s} {sc.duration_s / 60:6.0f} min  {sc.plant_model:6s} {line:10s} {sc.description}")
     return 0
 
 
@@ -166,8 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", default="paper", help="built-in scenario name or a TOML file (default: paper)")
     p.add_argument("--controllers", default="pid,mpc", help="comma-separated: pid, mpc (default: pid,mpc)")
     p.add_argument("--out", default="out/study", help="output directory (default: out/study)")
-    p.add_argument("--config", default=None, help="plant config TOML (default: config/pipeline.toml)")
+    p.add_argument("--config", default=None,
+                   help="plant config TOML (default: the scenario's line, else config/pipeline.toml)")
     p.add_argument("--controller-config", default=None, help="controller TOML (default: config/controller.toml)")
+    p.add_argument("--split-rule", default=None, choices=("centre", "upstream", "downstream", "energy"),
+                   help="how the stations share the rise (default: the controller config's [split] rule)")
     p.add_argument("--no-report", action="store_true", help="skip report.html and the figures")
     p.set_defaults(func=_cmd_study)
 

@@ -555,7 +555,7 @@ class HilRun:
                                                             "fallback_rung", "qp_status")},
                 # A cycle without a computation (plant link down) took none: 0, not NaN (the percentiles).
                 row["mode"], row["status"] or "", row["core_ms"] if math.isfinite(row["core_ms"]) else 0.0,
-                verdicts(meas.get(row["id"], {})), tags,
+                verdicts(meas.get(row["id"], {})), tags, stations=[st.name for st in plant_config.pipeline.stations],
             ))
             if k in moments:
                 rec.profiles.append(_profile_with_suctions(out, line))

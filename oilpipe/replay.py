@@ -70,7 +70,7 @@ def replay_study_record(
         rec.rows.append(record_row(
             row["t_s"], out, meas.get(row["id"], {}).get("flow_m3_s", {}).get("value"), row["setpoint_m3_s"],
             (row["speed_cmd_1"], row["speed_cmd_2"]), d, row["mode"], row["status"], row["core_ms"],
-            verdicts(meas.get(row["id"], {})),
+            verdicts(meas.get(row["id"], {})), stations=names,
         ))
         if row["wrote"]:
             for k, n in enumerate(names):

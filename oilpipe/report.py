@@ -20,6 +20,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from oilline.signals import station_tag  # noqa: E402
+
 __all__ = ["write_report"]
 
 BAND = 0.02
@@ -35,11 +37,12 @@ TIMELINE_STYLE = {  # kind -> (colour, label) on the flow figure and in the tabl
 UNITS = {
     "iae_m3": "m3", "ise_m6_s": "m6/s", "itae_m3_s": "m3 s", "max_abs_error_l_s": "l/s",
     "time_outside_band_s": "s", "overshoot_pct": "%", "settling_time_s": "s", "k_dist": "-",
-    "min_line_pressure_bar": "bar", "min_nps2_suction_bar": "bar", "max_pressure_bar": "bar",
+    "min_line_pressure_bar": "bar", "max_pressure_bar": "bar",
     "max_station_dp_mpa": "MPa", "max_pressure_rate_bar_s": "bar/s", "limit_violation_cycles": "cycles",
     "cycle_compute_ms": "ms", "disturbance_response_s": "s", "a_hat_error_pct_before_jump": "%",
     "qp_failures": "cycles", "fallback_cycles": "cycles", "setpoint_unreachable_s": "s",
     "safety_interventions": "cycles", "safety_degraded_cycles": "cycles", "sensor_faults_flagged": "tags",
+    "energy_kwh": "kWh", "delivered_m3": "m3", "specific_energy_kwh_m3": "kWh/m3", "station_energy_kwh": "kWh",
 }
 
 
@@ -210,8 +213,9 @@ def _fig_pressures(records, out: Path) -> str:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     for ax, which in zip(axes, ("discharge", "suction"), strict=True):
         for rec in records:
-            for st in ("nps1", "nps2"):
-                ax.plot(_minutes(rec), rec.column(f"{st}_{which}_bar"), lw=1, label=f"{rec.controller} {st.upper()}")
+            for st in rec.plant.pipeline.stations:
+                ax.plot(_minutes(rec), rec.column(station_tag(st.name, f"{which}_bar")), lw=1,
+                        label=f"{rec.controller} {st.name}")
         ax.set(xlabel="time [min]", ylabel="pressure [bar abs]", title=f"Station {which} (Fig. 3-4)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

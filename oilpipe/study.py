@@ -27,6 +27,7 @@ from controller.script import OperatorEvent, OperatorScript, ScriptAction
 from controller.settings import ControllerSettings
 from oilline.config import PlantConfig
 from oilline.hydraulics.line import Line, driving_pressure_pa
+from oilline.hydraulics.split import station_power_w
 from oilline.hydraulics.steady import steady_flow, steady_point_for_flow
 from oilline.scenarios import (
     LocalStopEvent,
@@ -110,8 +111,13 @@ def record_row(
     compute_ms: float,
     verdicts: dict[str, str] | None = None,
     tags: Sequence[str] = (),
+    *,
+    stations: Sequence[str],
 ) -> dict:
     """One cycle of a record: the true plant state at t and what the controller decided then.
+
+    ``stations`` are the line's station names: each gets its columns (``<station>_speed_cmd``,
+    ``_speed``, ``_suction_bar``, ``_discharge_bar``, ``_running``).
 
     ``verdicts`` are the validator's reasons for the readings it did not take as read
     (tag -> missing, nan, range, frozen, jump, bias, drift); each of ``tags`` gets
@@ -123,21 +129,19 @@ def record_row(
     records with it, so their metrics are computed from the same columns.
     """
     d = diagnostics
-    return {
+    row: dict = {
         "t_s": t_s,
         "flow_true_m3_s": out.flow_m3_s,
         "flow_measured_m3_s": math.nan if flow_measured_m3_s is None else flow_measured_m3_s,
         "setpoint_m3_s": setpoint_m3_s,
-        "nps1_speed_cmd": speed_cmd[0],
-        "nps2_speed_cmd": speed_cmd[1],
-        "nps1_speed": out.speeds[0],
-        "nps2_speed": out.speeds[1],
-        "nps1_suction_bar": out.suction_bar[0],
-        "nps1_discharge_bar": out.discharge_bar[0],
-        "nps2_suction_bar": out.suction_bar[1],
-        "nps2_discharge_bar": out.discharge_bar[1],
-        "nps1_running": float(out.running[0] and out.speeds[0] > 0.0),
-        "nps2_running": float(out.running[1] and out.speeds[1] > 0.0),
+    }
+    row.update((station_tag(n, "speed_cmd"), speed_cmd[k]) for k, n in enumerate(stations))
+    row.update((station_tag(n, "speed"), out.speeds[k]) for k, n in enumerate(stations))
+    for k, n in enumerate(stations):
+        row[station_tag(n, "suction_bar")] = out.suction_bar[k]
+        row[station_tag(n, "discharge_bar")] = out.discharge_bar[k]
+    row.update((station_tag(n, "running"), float(out.running[k] and out.speeds[k] > 0.0)) for k, n in enumerate(stations))
+    return row | {
         "min_line_bar": out.min_line_bar,
         "max_pressure_bar": out.max_pressure_bar,
         "viscosity_m2_s": out.viscosity_m2_s,
@@ -205,6 +209,7 @@ def run_scenario(
         plant.set_viscosity(nu0)
         core.take_over(speeds, running, Mode.AUTO, 0.0)
     tags = measurement_names(cfg.pipeline)
+    names = [st.name for st in cfg.pipeline.stations]
     sensors = Sensors(scenario.noise, tags)
     out = plant.outputs
     # The station PLCs stand between the core and the drives, as in the plant process.
@@ -241,7 +246,7 @@ def run_scenario(
         res = core.step(readings, t)
         record.rows.append(
             record_row(t, out, readings.get("flow_m3_s"), res.setpoint_m3_s, res.speeds, res.diagnostics,
-                       str(res.mode), res.status, res.compute_ms, res.bad, tags)
+                       str(res.mode), res.status, res.compute_ms, res.bad, tags, stations=names)
         )
         record.transitions += [
             {"t_s": tr.t_s, "from": str(tr.source), "to": str(tr.target), "reason": tr.reason, "by": tr.by}
@@ -350,7 +355,7 @@ def _true_discrete_pole(rec: RunRecord, t_s: float) -> float:
     i = int(np.searchsorted(t, t_s) - 1)
     row = rec.rows[max(i, 0)]
     q = row["flow_true_m3_s"]
-    speeds = (row["nps1_speed"], row["nps2_speed"])
+    speeds = tuple(row[station_tag(st.name, "speed")] for st in rec.plant.pipeline.stations)
     nu = row["viscosity_m2_s"]
     dq = 1e-4
     slope = (driving_pressure_pa(line, q + dq, speeds, nu) - driving_pressure_pa(line, q - dq, speeds, nu)) / (2 * dq)
@@ -361,6 +366,7 @@ def _true_discrete_pole(rec: RunRecord, t_s: float) -> float:
 def evaluate(rec: RunRecord) -> dict:
     """The metrics of one run (keys documented in the module docstring of oilpipe.metrics)."""
     sc, cfg = rec.scenario, rec.plant
+    names = [st.name for st in cfg.pipeline.stations]
     dt = sc.cycle_s
     t = rec.column("t_s")
     q = rec.column("flow_true_m3_s")
@@ -382,29 +388,35 @@ def evaluate(rec: RunRecord) -> dict:
         t_j, nu_a, nu_b = jump
         line = Line.from_config(cfg)
         i = int(np.searchsorted(t, t_j) - 1)
-        speeds = (rec.rows[i]["nps1_speed"], rec.rows[i]["nps2_speed"])
+        speeds = tuple(rec.rows[i][station_tag(n, "speed")] for n in names)
         dq_open = steady_flow(line, speeds, nu_b) - steady_flow(line, speeds, nu_a)
         after = op & (t >= t_j)
         res["k_dist"] = m.k_dist(e[after], dq_open)
-    n2_run = rec.column("nps2_running") > 0.5
+    running = {n: rec.column(station_tag(n, "running")) > 0.5 for n in names}
     res["min_line_pressure_bar"] = float(np.min(rec.column("min_line_bar")))
-    res["min_nps2_suction_bar"] = float(np.min(rec.column("nps2_suction_bar")[n2_run])) if n2_run.any() else None
+    for st in cfg.pipeline.stations[1:]:
+        # The lowest suction of each station with a suction limit, while it runs.
+        if st.suction_pressure_min_bar is not None:
+            run = running[st.name]
+            suction = rec.column(station_tag(st.name, "suction_bar"))
+            res[f"min_{st.name.lower()}_suction_bar"] = float(np.min(suction[run])) if run.any() else None
     res["max_pressure_bar"] = float(np.max(rec.column("max_pressure_bar")))
-    dp = np.maximum(
-        rec.column("nps1_discharge_bar") - rec.column("nps1_suction_bar"),
-        rec.column("nps2_discharge_bar") - rec.column("nps2_suction_bar"),
-    )
+    dp = np.max([rec.column(station_tag(n, "discharge_bar")) - rec.column(station_tag(n, "suction_bar"))
+                 for n in names], axis=0)
     res["max_station_dp_mpa"] = float(np.max(dp) / 10.0)
     # The pressure-rate limit binds a running station's discharge; a station that trips or stops runs
     # down on its drive, whatever the controller does.
     rates = []
-    for k in (1, 2):
-        run = rec.column(f"nps{k}_running") > 0.5
+    for n in names:
+        run = running[n]
         both = np.concatenate([[False], run[1:] & run[:-1]])
-        rates.append(np.where(both, m.max_rate(rec.column(f"nps{k}_discharge_bar"), dt), 0.0))
-    rate = np.maximum(rates[0], rates[1])
+        rates.append(np.where(both, m.max_rate(rec.column(station_tag(n, "discharge_bar")), dt), 0.0))
+    rate = np.max(rates, axis=0)
     res["max_pressure_rate_bar_s"] = float(np.max(rate))
-    violations = limit_violations(rec, rate, dp, n2_run, op)
+    # A trip's own surge: over the limit in its window, with no command of the controller's adding to it.
+    excused = trip_surge_cycles(rec) & ~commands_rose(rec)
+    res["trip_surge_cycles"] = int(np.count_nonzero(excused & (rate > cfg.limits.pressure_rate_max_bar_s + 1e-9)))
+    violations = limit_violations(rec, np.where(excused, 0.0, rate), dp, running, op)
     res["limit_violation_cycles"] = int(np.count_nonzero(violations))
     res["cycle_compute_ms"] = m.percentiles_ms(rec.column("compute_ms"))
     # Adaptive-controller figures, where the controller reports estimates.
@@ -432,20 +444,74 @@ def evaluate(rec: RunRecord) -> dict:
     res["safety_interventions"] = int(np.count_nonzero(rec.column("safety_intervened") > 0.5))
     res["safety_degraded_cycles"] = int(np.count_nonzero(rec.column("safety_degraded") > 0.5))
     res["sensor_faults_flagged"] = sorted({f for r in rec.rows for f in str(r["sensor_faults"]).split(",") if f})
+    res.update(energy_used(rec, running))
     return res
 
 
-def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_run: np.ndarray, op: np.ndarray) -> np.ndarray:
-    """Per cycle: is any limit broken? The set of limits is the one documented in docs/physics.md."""
+def energy_used(rec: RunRecord, running: dict[str, np.ndarray]) -> dict:
+    """Electric energy of the run, from the plant's truth: each running station's rise and flow over its pump
+    and drive efficiencies, over the whole run; the volume delivered, and the energy per m^3 of it."""
+    cfg, dt = rec.plant, rec.scenario.cycle_s
+    q = rec.column("flow_true_m3_s")
+    rho = cfg.pipeline.density_kg_m3
+    station_kwh = {}
+    for st in cfg.pipeline.stations:
+        rise_pa = (rec.column(station_tag(st.name, "discharge_bar")) - rec.column(station_tag(st.name, "suction_bar"))) * 1e5
+        power_w = [station_power_w(st, float(r), float(f), rho) if on else 0.0
+                   for r, f, on in zip(rise_pa, q, running[st.name], strict=True)]
+        station_kwh[st.name] = float(np.sum(power_w) * dt / 3.6e6)
+    energy = float(sum(station_kwh.values()))
+    delivered = float(np.sum(np.clip(q, 0.0, None)) * dt)
+    return {"energy_kwh": energy, "delivered_m3": delivered,
+            "specific_energy_kwh_m3": energy / delivered if delivered > 0.0 else None,
+            "station_energy_kwh": station_kwh}
+
+
+def trip_surge_cycles(rec: RunRecord) -> np.ndarray:
+    """Per cycle: inside a station trip's surge, from the trip until its drive has run down (and, on the MOC plant,
+    the surge has crossed the line and back, 2 L / c). No controller can stop the pressure change a trip causes:
+    its speeds move at their rate limit, the surge at the tripped drive's."""
+    t = rec.column("t_s")
+    out = np.zeros(len(t), dtype=bool)
+    cfg = rec.plant
+    travel = 2.0 * cfg.pipeline.length_m / cfg.pipeline.wave_speed_m_s if cfg.plant_model == "moc" else 0.0
+    for ev in rec.scenario.events:
+        if not isinstance(ev, StationTripEvent) or ev.station not in [s.name for s in cfg.pipeline.stations]:
+            continue
+        speed = rec.column(station_tag(ev.station, "speed"))
+        after = np.flatnonzero((t >= ev.t_s) & (speed <= 0.0))
+        t_down = float(t[after[0]]) if len(after) else float(t[-1])
+        out |= (t >= ev.t_s) & (t <= t_down + travel + rec.scenario.cycle_s + 1e-9)
+    return out
+
+
+def commands_rose(rec: RunRecord) -> np.ndarray:
+    """Per cycle: did any station's speed command rise in the cycle before (the change that acts by now), by more
+    than 1 % of the speed-rate limit (the safety layer's solution of a held speed moves by far less)?"""
+    n = len(rec.rows)
+    out = np.zeros(n, dtype=bool)
+    tol = 0.01 * rec.plant.limits.speed_rate_max_per_cycle
+    for st in rec.plant.pipeline.stations:
+        cmd = rec.column(station_tag(st.name, "speed_cmd"))
+        rose = np.concatenate([[False], np.diff(cmd) > tol])  # decided at k, applied by k + 1
+        out[1:] |= rose[:-1]
+    return out
+
+
+def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, running: dict[str, np.ndarray],
+                     op: np.ndarray) -> np.ndarray:
+    """Per cycle: is any limit broken? The set of limits is the one documented in docs/physics.md.
+
+    ``running``: each station's running flag per cycle, by name."""
     cfg = rec.plant
     lim = cfg.limits
     tol = 1e-9
     bad = rec.column("max_pressure_bar") > lim.pressure_max_bar + tol
     bad |= dp_bar > lim.station_dp_max_mpa * 10.0 + tol
     bad |= rate > lim.pressure_rate_max_bar_s + tol
-    s2 = cfg.pipeline.stations[1].suction_pressure_min_bar
-    if s2 is not None:
-        bad |= n2_run & (rec.column("nps2_suction_bar") < s2 - tol)
+    for st in cfg.pipeline.stations[1:]:
+        if st.suction_pressure_min_bar is not None:
+            bad |= running[st.name] & (rec.column(station_tag(st.name, "suction_bar")) < st.suction_pressure_min_bar - tol)
     # P_min: the operating minimum in operation, the transient one while starting; a line that is
     # stopping or stopped comes to rest, which drains its high points whatever the speeds.
     starting = np.array([md == "Starting" for md in rec.strings("mode")])
@@ -453,8 +519,8 @@ def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_ru
     bad |= rec.column("min_line_bar") < p_min - tol
     # A station that starts or stops (a start-up, a change of line-up) passes below its lowest speed.
     changing = np.array([s == "lineup_change" for s in rec.strings("status")])
-    for k, st in enumerate(cfg.pipeline.stations[:2]):
-        n = rec.column(f"nps{k + 1}_speed_cmd")
+    for st in cfg.pipeline.stations:
+        n = rec.column(station_tag(st.name, "speed_cmd"))
         bad |= n > st.speed_max + tol
         bad |= op & ~changing & (n > 0.0) & (n < st.speed_min - tol)
         # The rate limit binds a running drive; a stop command (setpoint 0) is the drive's own ramp-down.
@@ -463,23 +529,32 @@ def limit_violations(rec: RunRecord, rate: np.ndarray, dp_bar: np.ndarray, n2_ru
     return bad
 
 
+def station_columns(names: Sequence[str]) -> tuple[str, ...]:
+    """The stations' columns of the time series, in its order."""
+    out = [station_tag(n, "speed_cmd") for n in names] + [station_tag(n, "running") for n in names]
+    out += [station_tag(n, "speed") for n in names]
+    for n in names:
+        out += [station_tag(n, "suction_bar"), station_tag(n, "discharge_bar")]
+    return tuple(out)
+
+
+TIMESERIES_HEAD = ("t_s", "flow_true_m3_s", "flow_measured_m3_s", "setpoint_m3_s")
 TIMESERIES_COLUMNS = (
-    "t_s", "flow_true_m3_s", "flow_measured_m3_s", "setpoint_m3_s", "nps1_speed_cmd", "nps2_speed_cmd",
-    "nps1_running", "nps2_running",
-    "nps1_speed", "nps2_speed", "nps1_suction_bar", "nps1_discharge_bar", "nps2_suction_bar",
-    "nps2_discharge_bar", "min_line_bar", "max_pressure_bar", "viscosity_m2_s", "flow_estimate_m3_s",
+    "min_line_bar", "max_pressure_bar", "viscosity_m2_s", "flow_estimate_m3_s",
     "disturbance_estimate_m3_s", "a_hat", "nis", "viscosity_estimate_m2_s", "target_flow_m3_s", "slack_max",
     "setpoint_reachable", "qp_status", "fallback_rung", "mode", "status", "compute_ms",
     "line_flow_estimate_m3_s", "sensor_faults", "substituted", "safety_intervened", "safety_binding",
     "safety_degraded", "verdicts", "setpoint_unreachable", "lineup", "lineup_advice", "lineup_change",
     "line_viscosity_m2_s", "fallback_reason",
 )
-"""The fixed columns; after them every station's state (``nps1_state``, ...) and a verdict per validated tag
-(``verdict_flow_m3_s``, ...), as many as the line has."""
+"""The fixed columns after the head and the stations' (``station_columns``); after them every station's state
+(``nps1_state``, ...) and a verdict per validated tag (``verdict_flow_m3_s``, ...), as many as the line has."""
 
 
 def timeseries_columns(records: list[RunRecord]) -> tuple[str, ...]:
-    """The fixed columns, then the line's own: station states and per-tag verdicts, in first-seen order."""
+    """The head, the stations', the fixed columns, then the line's own: station states and per-tag verdicts, in
+    first-seen order."""
+    names = [s.name for s in records[0].plant.pipeline.stations] if records else []
     extra: dict[str, None] = {}
     for rec in records:
         for r in rec.rows[:1]:
@@ -487,7 +562,7 @@ def timeseries_columns(records: list[RunRecord]) -> tuple[str, ...]:
     for rec in records:
         for r in rec.rows[:1]:
             extra.update((k, None) for k in r if k.startswith("verdict_"))
-    return (*TIMESERIES_COLUMNS, *extra)
+    return (*TIMESERIES_HEAD, *station_columns(names), *TIMESERIES_COLUMNS, *extra)
 
 
 def write_timeseries(records: list[RunRecord], path: Path) -> None:

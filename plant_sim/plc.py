@@ -59,6 +59,8 @@ from oilline.config import (
     default_config_dir,
     load_toml_model,
 )
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
 from oilline.tagcodec import counter_newer
 
 __all__ = [
@@ -66,6 +68,7 @@ __all__ = [
     "PlcFile",
     "load_plc_config",
     "check_plc_config",
+    "local_safe_speeds",
     "TripCause",
     "StationCommand",
     "SupervisorCommands",
@@ -109,8 +112,9 @@ class PlcConfig(Frozen):
         0.005, gt=0.0, le=10.0, description="local mode: ramp of the target toward the safe speed [1/s]"
     )
     local_safe_speed: dict[str, Speed] = Field(
-        default_factory=lambda: {"NPS1": 0.85, "NPS2": 0.5},
-        description="local mode: safe relative speed per station name [-]",
+        default_factory=dict,
+        description="local mode: safe relative speed per station name [-], overriding the line's "
+        "(``local_safe_speed`` of each station in the plant configuration, or computed from the line)",
     )
     speed_rate_max_per_s: float = Field(
         0.0125,
@@ -174,15 +178,15 @@ def load_plc_config(path: Path | str | None = None) -> PlcConfig:
 def check_plc_config(plc: PlcConfig, plant: PlantConfig, source: str = "plc") -> None:
     """Cross-check the PLC settings against the plant's stations; raises :class:`ConfigError`."""
     names = [s.name for s in plant.pipeline.stations]
-    keys = sorted(plc.local_safe_speed)
-    if keys != sorted(names):
+    unknown = sorted(set(plc.local_safe_speed) - set(names))
+    if unknown:
         raise ConfigError(
-            f"{source}: invalid configuration\n  - plc.local_safe_speed: stations {keys} "
-            f"do not match the pipeline's stations {names}"
+            f"{source}: invalid configuration\n  - plc.local_safe_speed: {unknown} are not stations of the "
+            f"pipeline (its stations: {names})"
         )
     for s in plant.pipeline.stations:
-        v = plc.local_safe_speed[s.name]
-        if not s.speed_min <= v <= s.speed_max:
+        v = plc.local_safe_speed.get(s.name)
+        if v is not None and not s.speed_min <= v <= s.speed_max:
             raise ConfigError(
                 f"{source}: invalid configuration\n  - plc.local_safe_speed.{s.name} = {v}: "
                 f"outside the station's speed range (allowed: ge {s.speed_min}, le {s.speed_max})"
@@ -192,6 +196,21 @@ def check_plc_config(plc: PlcConfig, plant: PlantConfig, source: str = "plc") ->
                 f"{source}: invalid configuration\n  - {s.name}.position_km = {s.position_km}: a station PLC "
                 f"needs its station inside the line [0, {plant.pipeline.length_km}) km"
             )
+
+
+def local_safe_speeds(plc: PlcConfig, plant: PlantConfig) -> tuple[float, ...]:
+    """Each station's speed in local mode: the PLC's override, else the station's own setting, else the
+    centre split at the middle of the line's feasible flow range at the design viscosity (every station
+    running: a steady point inside every limit)."""
+    stations = plant.pipeline.stations
+    given = [plc.local_safe_speed.get(s.name, s.local_safe_speed) for s in stations]
+    if all(v is not None for v in given):
+        return tuple(float(v) for v in given)  # type: ignore[arg-type]
+    line = Line.from_config(plant)
+    nu = plant.pipeline.viscosity_m2_s
+    lo, hi = feasible_flow_range(line, nu)
+    point = steady_point_for_flow(line, 0.5 * (lo + hi), nu, "centre")
+    return tuple(float(v) if v is not None else n for v, n in zip(given, point.speeds, strict=True))
 
 
 class TripCause(enum.IntEnum):
@@ -396,6 +415,7 @@ class StationPlcs:
 
     def __post_init__(self) -> None:
         check_plc_config(self.plc, self.plant)
+        self._safe_speeds = local_safe_speeds(self.plc, self.plant)
         stations = self.plant.pipeline.stations
         if not len(self.initial_running) == len(self.initial_speeds) == len(stations):
             raise ValueError("initial_running and initial_speeds need one entry per station")
@@ -570,7 +590,7 @@ class StationPlcs:
                 target = 0.0  # a stop is the drive's own ramp-down, never slowed
             elif s.local:
                 if t_s - s.local_since_s >= self.plc.local_hold_s - 1e-9:
-                    safe = self.plc.local_safe_speed[cfg.name]
+                    safe = self._safe_speeds[k]
                     step = self.plc.local_ramp_per_s * dt_s
                     s.local_target += max(-step, min(step, safe - s.local_target))
                 target = s.local_target

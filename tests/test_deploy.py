@@ -123,9 +123,11 @@ def test_configmaps_are_generated_from_config(rendered):
     assert cfg["data"]["service.toml"] == (ROOT / "deploy" / "config" / "service.toml").read_text()
     assert cfg["data"]["dispatch.container.toml"] == (ROOT / "deploy" / "config" / "dispatch.container.toml").read_text()
     scenarios = {p.name: p.read_text() for p in (ROOT / "config" / "scenarios").glob("*.toml")}
-    for name, text in scenarios.items():  # every built-in scenario, as it is
+    lines = {p.name: p.read_text() for p in (ROOT / "config" / "lines").glob("*.toml")}
+    for name, text in (scenarios | lines).items():  # every built-in scenario and line, as it is
         assert cfg["data"][name] == text, name
-    assert set(cfg["data"]) == set(scenarios) | {"pipeline.toml", "controller.toml", "controller-moc.toml",
+    assert not set(scenarios) & set(lines)  # flat keys: no scenario and line share a file name
+    assert set(cfg["data"]) == set(scenarios) | set(lines) | {"pipeline.toml", "controller.toml", "controller-moc.toml",
                                                  "tags.toml", "plc.toml", "dispatch.toml", "service.toml",
                                                  "dispatch.container.toml"}
     # each workload mounts the generated name (hashed by kubectl kustomize: a new config rolls the pods) at
@@ -136,7 +138,8 @@ def test_configmaps_are_generated_from_config(rendered):
         assert vol["configMap"]["name"] == cfg["metadata"]["name"], kind
         items = {it["key"]: it["path"] for it in vol["configMap"]["items"]}
         assert set(items) == set(cfg["data"]), kind
-        assert all(items[k] == (f"scenarios/{k}" if k in scenarios else k) for k in items), kind
+        assert all(items[k] == (f"scenarios/{k}" if k in scenarios else f"lines/{k}" if k in lines else k)
+                   for k in items), kind
         mounts = {m["mountPath"]: m["name"] for m in pod["containers"][0]["volumeMounts"]}
         assert mounts["/etc/oilpipe"] == vol["name"]
         assert not [m for m in mounts if m.startswith("/etc/oilpipe/")], mounts

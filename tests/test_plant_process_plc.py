@@ -19,9 +19,11 @@ from test_plant_process import (
     scenario_file,
 )
 
-from plant_sim.plc import load_plc_config
+from oilline.config import load_plant_config
+from plant_sim.plc import load_plc_config, local_safe_speeds
 
 PLC = load_plc_config()
+CFG = load_plant_config()
 
 
 def decode(raw):
@@ -59,7 +61,7 @@ def test_watchdog_local_mode_in_lockstep_exactly_after_watchdog_cycles(tmp_path)
             prev = out
             out = decode(ls.step(beat=False))
         ramp = PLC.local_ramp_per_s * 2.0
-        safe1, safe2 = PLC.local_safe_speed["NPS1"], PLC.local_safe_speed["NPS2"]
+        safe1, safe2 = local_safe_speeds(PLC, CFG)
         t1, t2 = out["nps1_speed_target"].value, out["nps2_speed_target"].value
         assert abs(t1 - safe1) < abs(held[0] - safe1) and abs(t2 - safe2) <= abs(held[1] - safe2)
         assert abs(t1 - prev["nps1_speed_target"].value) <= ramp + 1e-6

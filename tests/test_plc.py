@@ -9,6 +9,8 @@ from __future__ import annotations
 import pytest
 
 from oilline.config import ConfigError, PlantConfig
+from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import feasible_flow_range, steady_flow, steady_point_for_flow
 from plant_sim.plc import (
     PlcConfig,
     StationCommand,
@@ -18,6 +20,7 @@ from plant_sim.plc import (
     TripCause,
     WriteBack,
     load_plc_config,
+    local_safe_speeds,
 )
 
 CFG = PlantConfig()
@@ -186,8 +189,27 @@ def test_config_errors_name_the_field(tmp_path):
     bad.write_text("[plc]\nwatchdog_cycle = 3\n")
     with pytest.raises(ConfigError, match=r"plc\.watchdog_cycle"):
         load_plc_config(bad)
-    with pytest.raises(ConfigError, match=r"plc\.local_safe_speed: stations \['NPS1'\]"):
-        StationPlcs(PlcConfig(local_safe_speed={"NPS1": 0.8}), CFG, (True, True), (0.8, 0.5))
+    with pytest.raises(ConfigError, match=r"plc\.local_safe_speed: \['NPS9'\] are not stations of the pipeline"):
+        StationPlcs(PlcConfig(local_safe_speed={"NPS1": 0.8, "NPS9": 0.8}), CFG, (True, True), (0.8, 0.5))
     with pytest.raises(ConfigError, match=r"plc\.local_safe_speed\.NPS2 = 0\.3: outside"):
         StationPlcs(PlcConfig(local_safe_speed={"NPS1": 0.8, "NPS2": 0.3}), CFG, (True, True), (0.8, 0.5))
     assert load_plc_config() == PlcConfig()  # config/plc.toml states the defaults
+
+
+def test_local_safe_speeds_come_from_the_plc_the_station_or_the_line():
+    assert local_safe_speeds(PlcConfig(), CFG) == (0.85, 0.5)  # the stations' own (config/pipeline.toml)
+    assert local_safe_speeds(PlcConfig(local_safe_speed={"NPS2": 0.6}), CFG) == (0.85, 0.6)
+    # A station without one: the centre split in the middle of the feasible range, inside every limit.
+    data = CFG.model_dump()
+    for st in data["pipeline"]["stations"]:
+        st["local_safe_speed"] = None
+    bare = PlantConfig.model_validate(data)
+    line = Line.from_config(bare)
+    nu = bare.pipeline.viscosity_m2_s
+    lo, hi = feasible_flow_range(line, nu)
+    speeds = local_safe_speeds(PlcConfig(local_safe_speed={"NPS1": 0.86}), bare)
+    assert speeds[0] == 0.86
+    assert speeds[1] == pytest.approx(steady_point_for_flow(line, 0.5 * (lo + hi), nu, "centre").speeds[1])
+    q = steady_flow(line, local_safe_speeds(PlcConfig(), bare), nu)
+    point = steady_point_for_flow(line, q, nu, "centre", suction_margin_bar=0.0)
+    assert lo < q < hi and point.feasible

@@ -27,6 +27,7 @@ from plant_sim.plc import (
     TripCause,
     WriteBack,
     load_plc_config,
+    local_safe_speeds,
     override_cap,
     predict_pressures,
     station_inputs,
@@ -101,7 +102,7 @@ def test_a_trip_and_local_modes_own_ramp_are_not_slowed_by_the_rate_limit():
     # The supervisor releases NPS-1 to local: its ramp toward the safe speed (0.85) is local_ramp_per_s
     # (0.01 per scan, no hold here), not the supervisor rate limit (0.002 per scan).
     n1 = inp[0].speed
-    assert n1 + 0.02 < PlcConfig().local_safe_speed["NPS1"]
+    assert n1 + 0.02 < local_safe_speeds(PlcConfig(), CFG)[0]
     plcs.scan_commands(DT, DT, cmds(2, remote=(False, True)), inp)
     drive = plcs.scan_commands(2 * DT, DT, cmds(3, remote=(False, True)), inp)
     assert plcs.status()[0].local_mode and drive.speed_targets[0] == pytest.approx(n1 + 0.02)
@@ -219,7 +220,7 @@ def test_overrides_work_for_any_number_of_stations():
         "name": "NPS3", "position_km": 150.0, "speed_min": 0.5, "speed_max": 1.1, "suction_pressure_min_bar": 6.0,
         "pump": {"a0_m": 300.0, "a1_s2_m5": 100.0}})
     cfg3 = PlantConfig.model_validate(data)
-    plc = PlcConfig(local_safe_speed={"NPS1": 0.85, "NPS2": 0.5, "NPS3": 0.5})
+    plc = PlcConfig(local_safe_speed={"NPS3": 0.5})
     plcs = StationPlcs(plc, cfg3, (True, True, True), (0.9, 0.7, 0.6))
     inputs = (StationInputs(0.9, 1.0, 30.0), StationInputs(0.7, 10.0, 20.0), StationInputs(0.6, 6.1, 12.0))
     drive = plcs.scan_commands(0.0, DT, SupervisorCommands(1, (StationCommand(True, False, 0.9),) * 3), inputs)

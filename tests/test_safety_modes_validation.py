@@ -162,14 +162,14 @@ def test_startup_plan_holds_suction_and_reaches_the_operating_point():
     plan = startup_plan(split, 0.55, 1800.0, StartupSettings())
     assert plan.speeds(0.0) == (0.0, 0.0)
     assert plan.speeds(1800.0) == pytest.approx(split.speeds(0.55))
-    assert not plan.nps2_running(plan.nps2_run_from_s - 1) and plan.nps2_running(plan.nps2_run_from_s)
+    assert not plan.running(plan.run_from_s[1] - 1)[1] and plan.running(plan.run_from_s[1]) == (True, True)
     # NPS-1 alone up to the hand-over flow keeps NPS-2 suction far above its limit, and dP inside 3.5 MPa.
     q_a = 0.97 * 0.55
-    discharge, suction2 = split.nps1_alone_pressures_bar(q_a)
+    discharge, suction2 = split.head_alone_pressures_bar(q_a)
     assert suction2 > 8.5 and discharge - 1.0 <= 35.0
     stop = stop_plan(split, (0.85, 0.53), 0.55, 1200.0, StartupSettings())
     assert stop.speeds(0.0) == pytest.approx((0.85, 0.53)) and stop.speeds(1200.0) == (0.0, 0.0)
-    assert stop.nps2_running(0.0) and not stop.nps2_running(1199.0)
+    assert stop.running(0.0) == (True, True) and stop.running(1199.0) == (True, False)
 
 
 def test_sensor_names_cover_every_measurement():

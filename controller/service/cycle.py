@@ -319,11 +319,11 @@ class ControlCycle:
         """Make the core continue from what the plant does now (after a link loss, in local mode)."""
         core = self.core
         if not any(view.running) and any(core.run) and core.modes.mode != Mode.STOPPED:
-            core.take_over((0.0, 0.0), (False, False), Mode.STOPPED, t_s)
+            core.take_over((0.0,) * len(core.run), (False,) * len(core.run), Mode.STOPPED, t_s)
             events.append(Event("alarm", "no station running on the plant: controller goes to Stopped", t_s,
                                 data={"alarm": "plant_stopped"}))
             return
-        core.resync((view.speeds[0], view.speeds[1]), (view.running[0], view.running[1]))
+        core.resync(tuple(view.speeds), tuple(view.running))
 
     # ---------------------------------------------------------------- the stages
     async def _compute(self, readings: dict[str, float | None], t_s: float) -> tuple[CycleResult | None, str]:

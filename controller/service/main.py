@@ -225,7 +225,7 @@ class ControllerService:
                 mode = Mode.FALLBACK
             else:
                 mode = Mode.AUTO
-            core.take_over((view.speeds[0], view.speeds[1]), (view.running[0], view.running[1]), mode, t0)
+            core.take_over(tuple(view.speeds), tuple(view.running), mode, t0)
             if mode == Mode.FALLBACK:
                 core.modes.fallback_kind = (state.fallback_kind if state is not None else "") or "pid"
                 core.modes.fallback_by_operator = state.fallback_by_operator if state is not None else False
@@ -237,7 +237,7 @@ class ControllerService:
             if any(view.running) and state.mode == Mode.STOPPING:
                 core.command("stop", t0, user="warm-restart")
         message = (f"take over at plant time {view.plant_time_s:.1f} s in {mode}: speeds "
-                   f"{view.speeds[0]:.4f}, {view.speeds[1]:.4f}, running {list(view.running)}; {why}"
+                   f"{', '.join(f'{v:.4f}' for v in view.speeds)}, running {list(view.running)}; {why}"
                    f"{'; estimator/identifier state restored' if restored else ''}")
         log.info(message)
         events.append(Event("service", message, t0, data={

@@ -79,7 +79,8 @@ spec:
         - name: config
           configMap:
             name: oilpipe-config
-            # every key: the config files at /etc/oilpipe, the scenarios under /etc/oilpipe/scenarios
+            # every key: the config files at /etc/oilpipe, the scenarios under /etc/oilpipe/scenarios, the
+            # lines under /etc/oilpipe/lines
             items:
               - {key: pipeline.toml, path: pipeline.toml}
               - {key: controller.toml, path: controller.toml}
@@ -97,6 +98,11 @@ spec:
               - {key: setpoint-unreachable.toml, path: scenarios/setpoint-unreachable.toml}
               - {key: pump-trip.toml, path: scenarios/pump-trip.toml}
               - {key: emergency-shutdown.toml, path: scenarios/emergency-shutdown.toml}
+              - {key: trunk-startup.toml, path: scenarios/trunk-startup.toml}
+              - {key: trunk-viscosity.toml, path: scenarios/trunk-viscosity.toml}
+              - {key: trunk-station-trip.toml, path: scenarios/trunk-station-trip.toml}
+              - {key: trunk-day.toml, path: scenarios/trunk-day.toml}
+              - {key: trunk-520.toml, path: lines/trunk-520.toml}
         - name: tmp
           emptyDir: {}
 ---
