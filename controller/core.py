@@ -290,7 +290,7 @@ class ControlCore:
             raise ValueError(f"manual speed {speed} for {st.name} outside [{st.speed_min}, {st.speed_max}]")
         cur = list(self.op.manual_speeds or self.applied)
         cur[station] = float(speed)
-        self.op.manual_speeds = (cur[0], cur[1])
+        self.op.manual_speeds = tuple(cur)
 
     def fall_back(self, kind: str, reason: str, t_s: float) -> None:
         """A fallback for a reason only the service sees (plant link lost, a station in local mode)."""

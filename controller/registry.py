@@ -40,5 +40,5 @@ def make_operating_controller(
         # ``[adaptive.wave] enabled``: the wave design model, the same contract for a plant whose meter sees
         # the stations through pressure waves.
         design = WaveMpc if settings.adaptive.wave.enabled else AdaptiveMpc
-        return design(plant, settings.adaptive, cycle_s)
+        return design(plant, settings.adaptive, cycle_s, settings.split.rule)
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLER_NAMES)}")

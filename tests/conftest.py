@@ -46,6 +46,7 @@ MODULES: dict[str, tuple[str, ...]] = {
     "test_hydraulics": (UNIT,),                # friction, pumps, profiles against independent numbers
     "test_steady_n_stations": (UNIT,),         # steady states and load splits of 1-5 station lines
     "test_n_station_study": (UNIT, SLOW),      # the PID closed loop on 1, 3 and 5 station lines (offline study); 22 s
+    "test_mpc_n_stations": (UNIT,),            # the MPC's pressure map against the profile on 1, 2, 3, 5 stations
     "test_trunk_line": (UNIT, SLOW),           # the 520 km line's scenarios, the energy of a run, a trip's surge
     "test_kalman": (UNIT,),                    # Kalman filter, NIS monitor
     "test_rls": (UNIT,),                       # recursive least squares

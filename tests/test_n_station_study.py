@@ -1,4 +1,4 @@
-"""Closed loop on lines of 1, 3 and 5 stations: the PID baseline through start-up, operation and stop.
+"""Closed loop on lines of 1, 3 and 5 stations: the PID baseline and the MPC through start-up, operation and stop.
 
 Each line's operating points come from its physics (the feasible range of the whole line at both of the
 run's viscosities), the run is the offline study (the lumped plant, the station PLCs, the control core with
@@ -41,12 +41,13 @@ def _scenario(line: Line) -> Scenario:
     })
 
 
+@pytest.mark.parametrize("controller", ["pid", "mpc"])
 @pytest.mark.parametrize("stations", [1, 3, 5])
-def test_the_pid_runs_any_line_within_every_limit(stations):
+def test_the_controllers_run_any_line_within_every_limit(stations, controller):
     line = LINES[stations]()
     cfg = _config(line)
     sc = _scenario(line)
-    rec = run_scenario(sc, cfg, load_controller_settings(None), "pid")
+    rec = run_scenario(sc, cfg, load_controller_settings(None), controller)
     met = evaluate(rec)
     names = [s.name for s in cfg.pipeline.stations]
     assert met["limit_violation_cycles"] == 0

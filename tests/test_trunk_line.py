@@ -77,14 +77,16 @@ def test_the_energy_of_a_run_is_the_stations_electric_power_over_time():
     assert met["specific_energy_kwh_m3"] == pytest.approx(point.specific_energy_kwh_m3, rel=0.01)
 
 
-def test_the_energy_optimal_split_saves_on_the_same_run():
-    """At 0.605 m3/s on the study's line the energy rule's steady point draws 2 % less than the centre rule's."""
+@pytest.mark.parametrize("controller", ["pid", "mpc"])
+def test_the_energy_optimal_split_saves_on_the_same_run(controller):
+    """At 0.605 m3/s on the study's line the energy rule's steady point draws 2 % less than the centre rule's:
+    the PID's split map and the MPC's steady target both settle there."""
     cfg = PlantConfig()
     base = load_controller_settings(None)
     runs = {}
     for rule in ("centre", "energy"):
         settings = base.model_copy(update={"split": base.split.model_copy(update={"rule": rule})})
-        rec = run_scenario(_steady(0.605, 1200.0), cfg, settings, "pid")
+        rec = run_scenario(_steady(0.605, 1200.0), cfg, settings, controller)
         runs[rule] = evaluate(rec)
         assert runs[rule]["limit_violation_cycles"] == 0
     line = Line.from_config(cfg)
@@ -102,6 +104,20 @@ def trip_run():
     sc = load_scenario("trunk-station-trip")
     rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), "pid")
     return rec, evaluate(rec)
+
+
+def test_under_the_mpc_the_trip_is_replanned_too_and_the_pid_runs_the_reduced_line_up():
+    """The MPC is designed for the whole line-up: on HPS1 + PS2 alone the PID takes over (Fallback), with no
+    line stop and no limit broken."""
+    sc = load_scenario("trunk-station-trip")
+    rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), "mpc")
+    met = evaluate(rec)
+    assert met["limit_violation_cycles"] == 0 and met["sensor_faults_flagged"] == []
+    modes = rec.strings("mode")
+    t = rec.column("t_s")
+    assert set(modes[: int(np.searchsorted(t, 1800.0))]) == {"Auto"}
+    assert set(modes[int(np.searchsorted(t, 1800.0)):]) == {"Fallback"}
+    assert [tr["reason"] for tr in rec.transitions if tr["to"] == "Fallback"][0].startswith("station PS3 tripped")
 
 
 def test_a_station_trip_on_the_trunk_is_replanned_without_a_line_stop(trip_run):
@@ -139,11 +155,18 @@ def test_a_trips_own_surge_is_counted_apart_and_a_command_that_adds_to_it_is_a_v
 
 
 @pytest.mark.parametrize("name", ["trunk-startup", "trunk-viscosity"])
-def test_the_trunk_start_up_and_viscosity_change_hold_every_limit(name):
+def test_the_trunk_start_up_and_viscosity_change_hold_every_limit_and_the_mpc_beats_the_pid(name):
     sc = load_scenario(name)
-    rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), "pid")
-    met = evaluate(rec)
-    assert met["limit_violation_cycles"] == 0 and met["fallback_cycles"] == 0
-    assert met["sensor_faults_flagged"] == []
-    assert met["time_outside_band_s"] == 0.0
-    assert met["specific_energy_kwh_m3"] is not None and 2.0 < met["specific_energy_kwh_m3"] < 6.0
+    met = {}
+    for controller in ("pid", "mpc"):
+        rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), controller)
+        met[controller] = m = evaluate(rec)
+        assert m["limit_violation_cycles"] == 0 and m["sensor_faults_flagged"] == []
+        # The heavier batch (+50 %) throws the MPC's estimator out of its innovation bound for a while: the
+        # PID holds the line until it has caught up, then the MPC is back in command.
+        assert m["fallback_cycles"] <= (60 if (name, controller) == ("trunk-viscosity", "mpc") else 0)
+        assert rec.strings("mode")[-1] == "Auto"
+        assert m["time_outside_band_s"] == 0.0
+        assert m["specific_energy_kwh_m3"] is not None and 2.0 < m["specific_energy_kwh_m3"] < 6.0
+    print(f"{name}: IAE pid {met['pid']['iae_m3']:.2f} m3, mpc {met['mpc']['iae_m3']:.2f} m3")
+    assert met["mpc"]["iae_m3"] < met["pid"]["iae_m3"]

@@ -1,1 +1,1 @@
-"""Adaptive-predictive controller: Kalman filter, RLS identifier, constrained two-station MPC."""
+"""Adaptive-predictive controller: Kalman filter, RLS identifier, constrained MPC of every station."""

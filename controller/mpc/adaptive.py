@@ -1,4 +1,4 @@
-"""The adaptive-predictive controller: Kalman filter, RLS and the constrained two-station MPC.
+"""The adaptive-predictive controller: Kalman filter, RLS and the constrained MPC of every station.
 
 ``AdaptiveMpc.step`` reads like the study's loop (Fig. 1):
 
@@ -47,13 +47,14 @@ from controller.mpc.kalman import (
     NoiseEstimator,
     offset_free_detectable,
 )
-from controller.mpc.mpc import MpcSolution, TwoStationMpc
+from controller.mpc.mpc import MpcSolution, StationMpc
 from controller.mpc.qp import RiseLinearisation
 from controller.mpc.rls import RecursiveLeastSquares
 from controller.mpc.settings import AdaptiveMpcSettings
 from controller.mpc.target import SteadyTarget
 from controller.mpc.viscosity_seed import ViscositySeed
 from oilline.config import PlantConfig
+from oilline.hydraulics.steady import SplitRule
 
 __all__ = ["AdaptiveMpc"]
 
@@ -73,7 +74,7 @@ class _Observation:
 
 
 class AdaptiveMpc(MpcBase):
-    """Adaptive MPC for the two-station line, implementing ``OperatingController``.
+    """Adaptive MPC for a line of any number of stations, implementing ``OperatingController``.
 
     Parameters
     ----------
@@ -85,14 +86,15 @@ class AdaptiveMpc(MpcBase):
         Control cycle. [s]
     """
 
-    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
+    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float,
+                 split_rule: SplitRule = "centre"):
         if settings.wave.enabled:
             # The settings ask for the wave design (controller.mpc.wave_mpc.WaveMpc), which the registry
             # builds; this lumped design would silently ignore them.
             raise ValueError("adaptive.wave.enabled selects the wave design: build it with "
                              "controller.registry.make_operating_controller (or WaveMpc)")
-        super().__init__(plant_config, settings, cycle_s)
-        self.mpc = TwoStationMpc(self.pmap, settings.mpc, self._speed_min, self._speed_max,
+        super().__init__(plant_config, settings, cycle_s, split_rule)
+        self.mpc = StationMpc(self.pmap, settings.mpc, self._speed_min, self._speed_max,
                                  self.limits.rate_per_cycle, self._step_bar, settings.ladder.solution_tolerance)
         ks = settings.kalman
         self.noise = NoiseEstimator([ks.measurement_noise], ks.noise_window_cycles, ks.noise_warmup_cycles,
@@ -248,11 +250,12 @@ class AdaptiveMpc(MpcBase):
 
     @staticmethod
     def _kf_input_matrix(model: DesignModel) -> np.ndarray:
-        # u = [dn_old (2), dn_new (2), 1]: the last column carries the drift c of a non-steady point.
-        B = np.zeros((2, 5))
-        B[0, 0:2] = model.b_old
-        B[0, 2:4] = model.b_new
-        B[0, 4] = model.c
+        # u = [dn_old (N), dn_new (N), 1]: the last column carries the drift c of a non-steady point.
+        n = len(model.speeds)
+        B = np.zeros((2, 2 * n + 1))
+        B[0, 0:n] = model.b_old
+        B[0, n:2 * n] = model.b_new
+        B[0, 2 * n] = model.c
         return B
 
     def _set_model(self, model: DesignModel, speeds_now, carry_report: bool) -> None:
@@ -526,7 +529,7 @@ class AdaptiveMpc(MpcBase):
             return
         lim = self.settings.mpc.pressure_bias_max_bar
         lin = RiseLinearisation.at(self.line, speeds, self._flow_estimate())
-        r1, r2 = float(lin.rise_bar[0]), float(lin.rise_bar[1])
+        rises = [float(v) for v in lin.rise_bar]
         measured = self._measured_pressures(pv)
         for row in self.pmap.measured_rows:
             if row.tag not in measured or row.tag in pv.bad:
@@ -534,7 +537,7 @@ class AdaptiveMpc(MpcBase):
             v = measured[row.tag]
             if not math.isfinite(v):
                 continue
-            err = v - row.value_bar(r1, r2)
+            err = v - row.value_bar(*rises)
             b = self._bias.get(row.name, 0.0)
             self._bias[row.name] = min(max(b + gain * (err - b), -lim), lim)
 
@@ -553,7 +556,7 @@ class AdaptiveMpc(MpcBase):
             disturbance_frame_m3_s=d,
             a_hat=float(m.a),
             b1=float(m.b[0]),
-            b2=float(m.b[1]),
+            b2=float(m.b[1]) if len(m.b) > 1 else None,
             design_time_constant_s=float(m.time_constant_s),
             nis=float(obs.nis) if math.isfinite(obs.nis) else 0.0,
             nis_window_mean=float(self.monitor.mean),

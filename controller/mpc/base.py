@@ -27,12 +27,16 @@ from controller.mpc.target import SteadyTarget, steady_target
 from controller.safety import SpeedLimits, clamp_speeds
 from oilline.config import PlantConfig
 from oilline.hydraulics.line import Line
-from oilline.hydraulics.steady import feasible_flow_range, steady_point_for_flow
+from oilline.hydraulics.steady import SplitRule, feasible_flow_range, steady_point_for_flow
 
 __all__ = ["MpcBase", "ladder_status"]
 
 RANGE_CACHE_ENTRIES = 32
-"""Feasible ranges kept, one per 1 % of viscosity: an oil that wanders does not grow the cache without bound."""
+"""Feasible ranges kept, one per viscosity step: an oil that wanders does not grow the cache without bound."""
+VISCOSITY_STEP = {1: 0.01, 2: 0.01}
+"""How far the viscosity estimate moves before the feasible range and the reference split are computed again, by
+number of stations: 1 % with one or two (closed forms, about 20 ms and 0.3 ms), 5 % with more (linear programs:
+0.7 s and 8 ms on five stations; 5 % of viscosity moves a range's ends by well under 1 %)."""
 
 
 def ladder_status(rung: int, estimator_fault: bool, unreachable: bool) -> str:
@@ -67,10 +71,11 @@ class MpcBase(ABC):
 
     name = "mpc"
 
-    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
-        if len(plant_config.pipeline.stations) != 2:
-            raise ValueError(f"{type(self).__name__} is designed for a line with two stations")
+    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float,
+                 split_rule: SplitRule = "centre"):
         self.config = plant_config
+        self.split_rule: SplitRule = split_rule
+        """The split the steady target settles on among the speeds that hold the flow (``[split] rule``)."""
         self.settings = settings
         self.cycle_s = float(cycle_s)
         self.line = Line.from_config(plant_config)
@@ -104,6 +109,7 @@ class MpcBase(ABC):
         self._bias: dict[str, float] = {}
         self._ref_cache: tuple[float, float, tuple[float, ...]] | None = None
         self._range_cache: dict[int, tuple[float, float] | None] = {}
+        self._viscosity_step = VISCOSITY_STEP.get(len(plant_config.pipeline.stations), 0.05)
         self._unreachable = False
         self._unreachable_count = 0
         self._fault_cycles = 0
@@ -111,9 +117,11 @@ class MpcBase(ABC):
         # The tags the measurements arrive under, spelled once (every cycle reads them).
         st = plant_config.pipeline.stations
         self._speed_tags = tuple(f"{s.name.lower()}_speed" for s in st)
-        self._pressure_tags = (f"{st[0].name.lower()}_discharge_pressure_bar",
-                               f"{st[1].name.lower()}_suction_pressure_bar",
-                               f"{st[1].name.lower()}_discharge_pressure_bar")
+        # (station, side, tag) in the pressure map's row order: NPS-1 discharge, then each further station's
+        # suction and discharge.
+        self._pressure_tags = tuple((k, side, f"{s.name.lower()}_{side}_pressure_bar")
+                                    for k, s in enumerate(st) for side in ("suction", "discharge")
+                                    if k > 0 or side == "discharge")
         self._route_tags = tuple(f"route_{km:g}km_pressure_bar".replace(".", "p")
                                  for km in plant_config.pipeline.route_points_km)
 
@@ -179,7 +187,7 @@ class MpcBase(ABC):
         diag["cycle_compute_ms"] = (time.perf_counter() - t0) * 1e3
         self.last_diagnostics = diag
         status = ladder_status(lad.rung, fault, self._unreachable)
-        return ControlOutput(speeds=(float(out[0]), float(out[1])), status=status, diagnostics=diag)
+        return ControlOutput(speeds=tuple(float(v) for v in out), status=status, diagnostics=diag)
 
     def track(self, pv: ProcessValues, setpoint_m3_s: float, applied: tuple[float, ...]) -> None:
         """Follow the plant while another mode commands: estimates stay warm, the ladder starts afresh."""
@@ -208,9 +216,9 @@ class MpcBase(ABC):
         return fault
 
     def _feasible_range(self, nu: float) -> tuple[float, float] | None:
-        """Both stations' feasible flow range at ``nu``."""
-        # 1 % steps of viscosity share one range: the search is ~20 ms, the range moves slowly with nu.
-        key = round(math.log(nu) / math.log(1.01))
+        """The feasible flow range at ``nu`` with every station running."""
+        # Steps of viscosity share one range (VISCOSITY_STEP): the range moves slowly with nu.
+        key = round(math.log(nu) / math.log(1.0 + self._viscosity_step))
         if key not in self._range_cache:
             try:
                 self._range_cache[key] = feasible_flow_range(self.line, nu, self.settings.mpc.suction_margin_bar)
@@ -237,17 +245,18 @@ class MpcBase(ABC):
 
     def _measured_pressures(self, pv: ProcessValues) -> dict[str, float]:
         """The pressure transmitters the pressure map has rows for, by tag (validity is the caller's check)."""
-        d1, s2, d2 = self._pressure_tags
-        measured = {d1: pv.discharge_bar[0], s2: pv.suction_bar[1], d2: pv.discharge_bar[1]}
+        measured = {tag: (pv.suction_bar[k] if side == "suction" else pv.discharge_bar[k])
+                    for k, side, tag in self._pressure_tags}
         for tag, v in zip(self._route_tags, pv.route_pressure_bar, strict=False):
             measured[tag] = v
         return measured
 
     def _reference_speeds(self, flow: float) -> tuple[float, ...]:
-        """Centre split of the feasible band at the estimated viscosity (recomputed when it moves by 1 %)."""
+        """The split rule's speeds at the estimated viscosity (recomputed when it moves by a step)."""
         c = self._ref_cache
-        if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > 0.01:
-            sp = steady_point_for_flow(self.line, flow, self._nu_hat, "centre", self.settings.mpc.suction_margin_bar)
+        if c is None or abs(c[0] - flow) > 1e-9 or abs(self._nu_hat / c[1] - 1.0) > self._viscosity_step:
+            sp = steady_point_for_flow(self.line, flow, self._nu_hat, self.split_rule,
+                                       self.settings.mpc.suction_margin_bar)
             c = self._ref_cache = (flow, self._nu_hat, sp.speeds)
         return c[2]
 

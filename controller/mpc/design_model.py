@@ -4,7 +4,7 @@ Two pieces of plant knowledge, both from the configuration (geometry, pump
 curves, nominal viscosity), never from the plant object:
 
 1. ``DesignModel``: the discrete first-order flow model around a point
-   (Q_lin, n_lin), two stations as two inputs,
+   (Q_lin, n_lin), each station an input,
 
        dQ(k+1) = a dQ(k) + b_old . dn(k) + b_new . dn(k+1) + c + d(k),
 
@@ -16,8 +16,8 @@ curves, nominal viscosity), never from the plant object:
    (b_old = 0). c is the free drift at a point that is not steady (start-up
    tracking); 0 at an operating point. d is the disturbance state.
 
-2. ``PressureMap``: every monitored pressure as c + alpha r1 + beta r2 in the
-   two stations' rises. In the rigid-column model (``oilline.hydraulics.line``)
+2. ``PressureMap``: every monitored pressure as c + sum_k a_k r_k in the
+   stations' rises. In the rigid-column model (``oilline.hydraulics.line``)
    the friction and the inertial term are both spread uniformly along the
    line and their sum equals sum(r) - static, so the friction cancels out of
    every pressure: pressures depend on the speeds and the flow (through the
@@ -224,14 +224,14 @@ def study_single_input_model(a: float = 0.8739, b: float = 0.0385) -> tuple[Arra
 
 @dataclass(frozen=True)
 class PressureRow:
-    """One monitored pressure P = const + alpha r1 + beta r2 and its limits. [bar]"""
+    """One monitored pressure P = const + sum_k coef_k r_k and its limits. [bar]"""
 
     name: str
     group: str
     """Slack group: rows of a group share one slack variable."""
     const_bar: float
-    alpha: float
-    beta: float
+    coef: tuple[float, ...]
+    """The row's coefficient of each station's rise, in station order. [-]"""
     lower_bar: float
     """-inf: no lower limit."""
     upper_bar: float
@@ -240,20 +240,31 @@ class PressureRow:
     tag: str | None = None
     """Measured tag whose reading corrects this row's bias, if any."""
 
-    def value_bar(self, r1_bar: float, r2_bar: float) -> float:
-        return self.const_bar + self.alpha * r1_bar + self.beta * r2_bar
+    def value_bar(self, *rises_bar: float) -> float:
+        v = self.const_bar
+        for c, r in zip(self.coef, rises_bar, strict=True):
+            v = v + c * r
+        return v
 
     @property
     def coefficients(self) -> tuple[float, ...]:
-        """The row's coefficient of each station's rise, in station order. [-]"""
-        return (self.alpha, self.beta)
+        return self.coef
+
+    @property
+    def alpha(self) -> float:
+        return self.coef[0]
+
+    @property
+    def beta(self) -> float:
+        return self.coef[1]
 
 
 class PressureMap:
-    """Affine map from the two station rises to every limited pressure of the line (2 stations).
+    """Affine map from the stations' rises to every limited pressure of the line, for any number of stations.
 
-    Rows: NPS-1 discharge (P_max), NPS-2 suction (its minimum), NPS-2
-    discharge (P_max), both stations' dP (station_dp_max), and every line
+    Rows: the head station's discharge (P_max), each further station's
+    suction (its minimum) and discharge (P_max), every station's dP
+    (station_dp_max), and every line
     node: P_min where the config applies it, P_max everywhere. Margins are
     subtracted from the limits here, so every consumer sees the same
     backed-off limit.
@@ -268,13 +279,11 @@ class PressureMap:
 
     def __init__(self, line: Line, pressure_margin_bar: float = 0.0, suction_margin_bar: float = 0.0):
         p, lim = line.pipeline, line.limits
-        if len(p.stations) != 2:
-            raise ValueError("the pressure map is defined for a line with exactly two stations")
         self.line = line
+        N = self.n_stations = len(p.stations)
         L = p.length_m
         x, z = line.x_m, line.z_m
-        i2 = line.station_index[1]
-        s = float(x[i2] / L)
+        idx = line.station_index
         static_bar = line.static_back_pressure_pa / BAR
         rho_g_bar = line.rho_g / BAR
         p_max = lim.pressure_max_bar - pressure_margin_bar
@@ -282,102 +291,100 @@ class PressureMap:
         dp_max = lim.station_dp_max_mpa * 10.0 - pressure_margin_bar
         p_in, p_tank = p.inlet_pressure_bar, p.tank_pressure_bar
         rows: list[PressureRow] = []
-        n1, n2 = (st.name.lower() for st in p.stations)
-        rows.append(PressureRow(f"{n1}_discharge", "p_max", p_in, 1.0, 0.0, -math.inf, p_max, 0.0,
-                                f"{n1}_discharge_pressure_bar"))
-        # Downstream of NPS-2: P(x) = P_tank + (L - x)/L (r1 + r2 - static) + rho g (z_L - z).
-        share2 = 1.0 - s
-        c2 = p_tank - share2 * static_bar + rho_g_bar * (float(z[-1]) - float(z[i2]))
-        s2_min = p.stations[1].suction_pressure_min_bar
-        rows.append(PressureRow(f"{n2}_suction", "suction_min", c2, share2, share2 - 1.0,
-                                (s2_min + suction_margin_bar) if s2_min is not None else -math.inf, p_max,
-                                float(x[i2] / 1e3), f"{n2}_suction_pressure_bar"))
-        rows.append(PressureRow(f"{n2}_discharge", "p_max", c2, share2, share2, -math.inf, p_max,
-                                float(x[i2] / 1e3), f"{n2}_discharge_pressure_bar"))
-        rows.append(PressureRow(f"{n1}_dp", "station_dp", 0.0, 1.0, 0.0, -math.inf, dp_max))
-        rows.append(PressureRow(f"{n2}_dp", "station_dp", 0.0, 0.0, 1.0, -math.inf, dp_max))
+        names = [st.name.lower() for st in p.stations]
+        rows.append(PressureRow(f"{names[0]}_discharge", "p_max", p_in, (1.0,) + (0.0,) * (N - 1), -math.inf, p_max,
+                                0.0, f"{names[0]}_discharge_pressure_bar"))
+        for k in range(1, N):
+            # Downstream of station k: P(x) = P_tank + (L - x)/L (sum r - static) + rho g (z_L - z) - sum_{j>k} r_j.
+            i = idx[k]
+            share = 1.0 - float(x[i] / L)
+            c = p_tank - share * static_bar + rho_g_bar * (float(z[-1]) - float(z[i]))
+            s_min = p.stations[k].suction_pressure_min_bar
+            rows.append(PressureRow(f"{names[k]}_suction", "suction_min", c,
+                                    tuple(share - 1.0 if j >= k else share for j in range(N)),
+                                    (s_min + suction_margin_bar) if s_min is not None else -math.inf, p_max,
+                                    float(x[i] / 1e3), f"{names[k]}_suction_pressure_bar"))
+            rows.append(PressureRow(f"{names[k]}_discharge", "p_max", c,
+                                    tuple(share - 1.0 if j > k else share for j in range(N)), -math.inf, p_max,
+                                    float(x[i] / 1e3), f"{names[k]}_discharge_pressure_bar"))
+        for k in range(N):
+            rows.append(PressureRow(f"{names[k]}_dp", "station_dp", 0.0,
+                                    tuple(1.0 if j == k else 0.0 for j in range(N)), -math.inf, dp_max))
         route = {round(km * 1e3): km for km in p.route_points_km}
+        stations_at = set(idx)
         self._nodes: list[PressureRow] = []
         for i in range(1, len(x) - 1):
-            if i == i2:
-                continue  # the station node is covered by its suction and discharge rows
+            if i in stations_at:
+                continue  # a station node is covered by its suction and discharge rows
             share = (L - float(x[i])) / L
             const = p_tank - share * static_bar + rho_g_bar * (float(z[-1]) - float(z[i]))
-            beta = share if i > i2 else share - 1.0
+            coef = tuple(share - 1.0 if idx[j] > i else share for j in range(N))
             lower = p_min if bool(line.p_min_mask[i]) else -math.inf
             km = route.get(round(float(x[i])))
             tag = _route_tag(km) if km is not None else None
-            self._nodes.append(PressureRow(f"line_{x[i] / 1e3:g}km", "line", const, share, beta, lower,
+            self._nodes.append(PressureRow(f"line_{x[i] / 1e3:g}km", "line", const, coef, lower,
                                            p_max, float(x[i] / 1e3), tag))
         self.station_rows = tuple(rows)
         self.node_rows = tuple(self._nodes)
         self.measured_rows = tuple(r for r in (*self.station_rows, *self.node_rows) if r.tag is not None)
         """The rows a transmitter measures (their bias is corrected from it), in row order."""
         self._node_c = np.array([r.const_bar for r in self._nodes])
-        self._node_a = np.array([r.alpha for r in self._nodes])
-        self._node_b = np.array([r.beta for r in self._nodes])
+        self._node_k = np.array([r.coef for r in self._nodes]).reshape(len(self._nodes), N)
         self._node_lo = np.array([r.lower_bar for r in self._nodes])
         self._node_hi = np.array([r.upper_bar for r in self._nodes])
-        # select_rows' tables: the station rows as plain floats (five rows: a loop beats array calls), the
-        # nodes as one matrix for a first look at all of them at once.
-        self._st_table = tuple((r, r.const_bar, r.alpha, r.beta, r.lower_bar, r.upper_bar, abs(r.alpha), abs(r.beta))
+        self._st_table = tuple((r, r.const_bar, r.coef, r.lower_bar, r.upper_bar, tuple(abs(c) for c in r.coef))
                                for r in rows)
-        # Each finite node limit as one entry of a stacked table: its margin at the centre of the box is
-        # m0 + ma r1 + mb r2 (ma, mb = +-alpha, +-beta), and its smallest margin over the box that less
-        # |alpha| s1 + |beta| s2.
         lo_ok, hi_ok = np.isfinite(self._node_lo), np.isfinite(self._node_hi)
         lo_i, hi_i = np.flatnonzero(lo_ok), np.flatnonzero(hi_ok)
         self._lim_node = np.concatenate([lo_i, hi_i])
         self._lim_sign = np.concatenate([np.ones(lo_i.size), -np.ones(hi_i.size)])
         self._lim_value = np.concatenate([self._node_lo[lo_i], self._node_hi[hi_i]])
-        self._lim_side = np.concatenate([np.zeros(lo_i.size, dtype=int), np.ones(hi_i.size, dtype=int)])
-        n_lo = lo_i.size
-        self._lim_n_lo = n_lo
+        self._lim_n_lo = lo_i.size
         sg, nd = self._lim_sign, self._lim_node
-        self._lim_x = np.column_stack([sg * (self._node_c[nd] - self._lim_value), sg * self._node_a[nd],
-                                       sg * self._node_b[nd]]) if nd.size else np.zeros((0, 3))
+        self._lim_x = (np.column_stack([sg * (self._node_c[nd] - self._lim_value)]
+                                       + [sg * self._node_k[nd, j] for j in range(N)])
+                       if nd.size else np.zeros((0, N + 1)))
         self._lim_x_abs = np.abs(self._lim_x[:, 1:])
-        # Loosened by far more than rounding: the first look may keep a limit the exact test drops, never the
-        # reverse.
         self._lim_tol = 1e-6 * (1.0 + np.abs(self._lim_value))
-        self._node_reach_a = np.abs(self._node_a)
-        self._node_reach_b = np.abs(self._node_b)
+        self._node_reach = np.abs(self._node_k)
+        self._corners = _box_points(N)
 
-    def select_rows(self, r1_bar: float, r2_bar: float, spread_bar) -> list[PressureRow]:
-        """The rows that can bind while the rises stay within +-spread of (r1, r2).
+    def select_rows(self, *args) -> list[PressureRow]:
+        """``select_rows(r1, ..., rN, spread)``: the two-station call spelled for N (see ``select``)."""
+        *rises, spread = args
+        return self.select(rises, spread)
 
-        A row is affine in (r1, r2), so over the box its value moves by at
-        most |alpha| spread_1 + |beta| spread_2: a row whose margin is larger
-        cannot become active and is left out of the QP (for a line node that
-        is almost all of them). Of the line nodes that remain, those with
-        the smallest margin at the centre or at a corner of the box are kept
-        (the minimum of an affine family over a box sits at a corner).
-        ``spread_bar`` is a scalar or one value per station. [bar]
-        """
+    def select(self, rises_bar, spread_bar) -> list[PressureRow]:
+        """The rows that can bind while the rises stay within +-spread of ``rises_bar`` (one per station). [bar]"""
+        N = self.n_stations
+        r = [float(v) for v in np.ravel(rises_bar)]
         if np.ndim(spread_bar) == 0 or np.size(spread_bar) == 1:
-            s1 = s2 = float(np.ravel(spread_bar)[0])
+            s = [float(np.ravel(spread_bar)[0])] * N
         else:
-            s1, s2 = float(spread_bar[0]), float(spread_bar[1])
+            s = [float(v) for v in np.ravel(spread_bar)]
         out = []
-        for row, c, a, b, lo, hi, ra, rb in self._st_table:
-            v = c + a * r1_bar + b * r2_bar
-            reach = ra * s1 + rb * s2
+        for row, c, a, lo, hi, ra in self._st_table:
+            v = c + a[0] * r[0]
+            reach = ra[0] * s[0]
+            for j in range(1, N):
+                v = v + a[j] * r[j]
+                reach = reach + ra[j] * s[j]
             if v - lo <= reach or hi - v <= reach:
                 out.append(row)
-        # A node can bind when its smallest margin over the box (at a corner: the centre's less the reach) is
-        # within the reach. A first look over all node limits at once keeps those near that; the corners are
-        # evaluated exactly for them alone, which chooses what evaluating them for every node would.
-        # (|s| + s: the corners lie |s| from the centre, the reach is s; the same as 2 s for a spread >= 0.)
-        first = (self._lim_x @ np.array([1.0, r1_bar, r2_bar])
-                 - self._lim_x_abs @ np.array([abs(s1) + s1, abs(s2) + s2]) <= self._lim_tol)
+        first = (self._lim_x @ np.array([1.0, *r])
+                 - self._lim_x_abs @ np.array([abs(sj) + sj for sj in s]) <= self._lim_tol)
         near = np.flatnonzero(first)
         if near.size == 0:
             return out
         nd = self._lim_node[near]
-        v = (self._node_c[nd, None] + self._node_a[nd, None] * (r1_bar + _CORNERS_1 * s1)
-             + self._node_b[nd, None] * (r2_bar + _CORNERS_2 * s2))
+        K, C = self._node_k, self._corners
+        v = self._node_c[nd, None] + K[nd, 0, None] * (r[0] + C[0] * s[0])
+        reach = self._node_reach[nd, 0] * s[0]
+        for j in range(1, N):
+            v = v + K[nd, j, None] * (r[j] + C[j] * s[j])
+            reach = reach + self._node_reach[nd, j] * s[j]
         margin = self._lim_sign[near, None] * (v - self._lim_value[near, None])
-        can_bind = margin.min(axis=1) <= self._node_reach_a[nd] * s1 + self._node_reach_b[nd] * s2
+        can_bind = margin.min(axis=1) <= reach
         masked = np.where(can_bind[:, None], margin, np.inf)
         split = int(np.searchsorted(near, self._lim_n_lo))
         chosen: set[int] = set()
@@ -387,9 +394,19 @@ class PressureMap:
         return out + [self._nodes[i] for i in sorted(chosen)]
 
 
-# The centre and the eight corners of the box of rises, in units of the spread.
-_CORNERS_1 = np.array([0.0, -1.0, 1.0, 0.0, 0.0, -1.0, -1.0, 1.0, 1.0])
-_CORNERS_2 = np.array([0.0, 0.0, 0.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
+def _box_points(n: int) -> np.ndarray:
+    """The centre, the 2n face centres and the 2^n corners of the box of rises, in units of the spread: (n, points).
+    For n = 2 the nine points of {-1, 0, 1}^2 in the order the two-station code listed them."""
+    pts = [np.zeros(n)]
+    for j in range(n):
+        for sgn in (-1.0, 1.0):
+            e = np.zeros(n)
+            e[j] = sgn
+            pts.append(e)
+    if n > 1:
+        for m in range(2 ** n):
+            pts.append(np.array([1.0 if (m >> (n - 1 - j)) & 1 else -1.0 for j in range(n)]))
+    return np.array(pts).T.copy()
 
 
 def _route_tag(km: float) -> str:

@@ -100,7 +100,7 @@ class FallbackLadder:
         return LadderStep(self.rung, tuple(float(v) for v in hold))
 
     def handover(self, applied) -> LadderStep:
-        """Straight to rung 3 (the two-station design does not apply, e.g. one station stopped)."""
+        """Straight to rung 3 (the design for the whole line-up does not apply, e.g. one station stopped)."""
         self._plan = None
         self.rung = 3
         return LadderStep(3, tuple(float(v) for v in np.asarray(applied, dtype=float)))

@@ -1,6 +1,6 @@
-"""The constrained two-station MPC: cost (26), constraints (27) and (1)-(3), one QP per cycle.
+"""The constrained MPC of every station: cost (26), constraints (27) and (1)-(3), one QP per cycle.
 
-``TwoStationMpc.solve`` composes the builders of ``controller.mpc.qp``:
+``StationMpc.solve`` composes the builders of ``controller.mpc.qp``:
 
 - cost: Q_w sum (q_i - q_s)^2 + R_w sum |du_j|^2 (26), plus a small term
   that keeps the rises near the steady target's split (the split is
@@ -40,7 +40,7 @@ from controller.mpc.qp import (
 )
 from controller.mpc.settings import MpcSettings
 
-__all__ = ["MpcSolution", "TwoStationMpc", "first_move_gains"]
+__all__ = ["MpcSolution", "StationMpc", "TwoStationMpc", "first_move_gains"]
 
 Array = NDArray[np.float64]
 
@@ -68,7 +68,7 @@ class MpcSolution:
         return max(self.slack.values(), default=0.0)
 
 
-class TwoStationMpc:
+class StationMpc:
     """Builds and solves the MPC's QP for the design model of the present cycle.
 
     Parameters
@@ -109,7 +109,7 @@ class TwoStationMpc:
         """The pressure rows that can bind over the control horizon, and the discharge rows among them."""
         # How far the rises can move over the control horizon (plus the flow's share and some room).
         spread = lin.gain_bar * self.rate * self.s.control_horizon + lin.flow_slope_bar * 0.05 + 1.0
-        rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
+        rows = self.pmap.select(lin.rise_bar, spread)
         return rows, [r for r in rows if r.name.endswith("_discharge")]
 
     def build(self, model: DesignModel, dq0: float, d: float, q_now: float, speeds_now, applied,
@@ -184,6 +184,10 @@ class TwoStationMpc:
         flow = (model.flow_m3_s + pred.q_free + pred.Phi @ res.x[: n_u * hu]) if pred is not None else np.zeros(0)
         return MpcSolution(True, tuple(float(v) for v in plan[0]), plan, "solved", res.cost, slack,
                            res.iterations, res.solve_ms, flow, data.G.shape[0])
+
+
+TwoStationMpc = StationMpc
+"""The name it had while it ran two stations only."""
 
 
 def first_move_gains(model: DesignModel, horizon: int, control_horizon: int, output_weight: float,

@@ -233,13 +233,12 @@ class RiseLinearisation:
         return out
 
 
-def _row_arrays(rows: list[PressureRow], bias_bar: dict[str, float]):
-    alpha = np.array([r.alpha for r in rows])
-    beta = np.array([r.beta for r in rows])
+def _row_arrays(rows: list[PressureRow], bias_bar: dict[str, float], n_u: int):
+    coef = np.array([r.coef for r in rows]).reshape(len(rows), n_u)
     const = np.array([r.const_bar + bias_bar.get(r.name, 0.0) for r in rows])
     lower = np.array([r.lower_bar for r in rows])
     upper = np.array([r.upper_bar for r in rows])
-    return alpha, beta, const, lower, upper
+    return coef, const, lower, upper
 
 
 def _horizon_rises(pred: Prediction, q_lin: float, lin: RiseLinearisation):
@@ -249,14 +248,23 @@ def _horizon_rises(pred: Prediction, q_lin: float, lin: RiseLinearisation):
     return lin.rises(speeds, flow)
 
 
+def _combine(coef, const, rises):
+    """Every row at every instant from the rises' expressions: E (H, rows, k), e (H, rows). Summed station by
+    station in order (for two stations: alpha E1 + beta E2 and const + alpha e1 + beta e2, as before)."""
+    E = coef[None, :, 0, None] * rises[0][0][:, None, :]
+    e = const[None, :] + coef[None, :, 0] * rises[0][1][:, None]
+    for j in range(1, len(rises)):
+        E = E + coef[None, :, j, None] * rises[j][0][:, None, :]
+        e = e + coef[None, :, j] * rises[j][1][:, None]
+    return E, e
+
+
 def pressure_rows(pred: Prediction, q_lin: float, rows: list[PressureRow], lin: RiseLinearisation,
                   bias_bar: dict[str, float], slack_cols: dict[str, int], nz: int) -> tuple[Array, Array]:
     """Soft pressure limits of every selected row at every predicted instant k+1..k+H_p (27), (1)-(3)."""
-    (E1, e1), (E2, e2) = _horizon_rises(pred, q_lin, lin)
-    alpha, beta, const, lower, upper = _row_arrays(rows, bias_bar)
-    # (H_p, rows, k) and (H_p, rows): every row at every instant.
-    E = alpha[None, :, None] * E1[:, None, :] + beta[None, :, None] * E2[:, None, :]
-    e = const[None, :] + alpha[None, :] * e1[:, None] + beta[None, :] * e2[:, None]
+    rises = _horizon_rises(pred, q_lin, lin)
+    coef, const, lower, upper = _row_arrays(rows, bias_bar, len(rises))
+    E, e = _combine(coef, const, rises)
     hp, nr = e.shape
     cols = np.tile([slack_cols[r.group] for r in rows], hp)
     return soft_rows(E.reshape(hp * nr, -1), e.reshape(-1), np.tile(lower, hp), np.tile(upper, hp), cols, nz)
@@ -268,16 +276,12 @@ def rate_rows(pred: Prediction, q_lin: float, q_now: float, rows: list[PressureR
 
     P(k) is the model value now (a bias cancels in the difference).
     """
-    (E1, e1), (E2, e2) = _horizon_rises(pred, q_lin, lin)
     k = pred.Phi.shape[1]
-    (F1, f1), (F2, f2) = lin.rises((np.zeros((len(lin.speeds), k)), pred.S_free[0]), (np.zeros(k), q_now))
-    E1 = np.vstack([F1[None, :], E1])
-    E2 = np.vstack([F2[None, :], E2])
-    e1 = np.concatenate([[f1], e1])
-    e2 = np.concatenate([[f2], e2])
-    alpha, beta, const, _, _ = _row_arrays(rows, {})
-    E = alpha[None, :, None] * E1[:, None, :] + beta[None, :, None] * E2[:, None, :]
-    e = const[None, :] + alpha[None, :] * e1[:, None] + beta[None, :] * e2[:, None]
+    now = lin.rises((np.zeros((len(lin.speeds), k)), pred.S_free[0]), (np.zeros(k), q_now))
+    rises = [(np.vstack([F[None, :], E]), np.concatenate([[f], e]))
+             for (E, e), (F, f) in zip(_horizon_rises(pred, q_lin, lin), now, strict=True)]
+    coef, const, _, _ = _row_arrays(rows, {}, len(rises))
+    E, e = _combine(coef, const, rises)
     dE = (E[1:] - E[:-1]).reshape(-1, k)
     de = (e[1:] - e[:-1]).reshape(-1)
     hp = pred.horizon

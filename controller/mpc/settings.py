@@ -159,7 +159,7 @@ class MpcSettings(Frozen):
         "ramp", description="drives ramp the speed over the cycle ('ramp', exact) or step it ('zoh', the study)"
     )
     pressure_margin_bar: float = Field(0.3, ge=0.0, le=10.0, description="back-off from every pressure limit [bar]")
-    suction_margin_bar: float = Field(0.5, ge=0.0, le=10.0, description="back-off from the NPS-2 suction minimum [bar]")
+    suction_margin_bar: float = Field(0.5, ge=0.0, le=10.0, description="back-off from each station's suction minimum [bar]")
     pressure_rate_share: float = Field(
         0.8, gt=0.0, le=1.0, description="share of the pressure-rate limit the plan may use (the clamp's) [-]"
     )

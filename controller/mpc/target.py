@@ -71,7 +71,7 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     q_ref = setpoint_m3_s - model.flow_m3_s
     ref = np.asarray(reference_speeds, dtype=float)
     spread = np.abs(lin.gain_bar * (ref - lin.speeds)) + 3.0
-    rows = pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
+    rows = pmap.select(lin.rise_bar, spread)
     groups = sorted({r.group for r in rows})
     nz = n_u + 1 + len(groups)
     col_t = n_u
@@ -89,8 +89,7 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
         flow_a = float(K @ du_a)
         rise_a = (lin.rise_bar + lin.gain_bar * (n_lin + du_a - lin.speeds)
                   - lin.flow_slope_bar * (model.flow_m3_s + q_off + flow_a - lin.flow_m3_s))
-        value = np.array([r.const_bar + bias_bar.get(r.name, 0.0) + r.alpha * rise_a[0] + r.beta * rise_a[1]
-                          for r in rows])
+        value = np.array([_row_value(r, bias_bar, rise_a) for r in rows])
         lower = np.array([r.lower_bar for r in rows])
         upper = np.array([r.upper_bar for r in rows])
         off = flow_a - (q_ref - q_off)  # the flow rows' residual with t = 0: zero up to rounding
@@ -107,12 +106,12 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     E_n[:, :n_u] = np.eye(n_u)
     E_q = np.zeros(nz)
     E_q[:n_u] = K
-    r1, r2 = lin.rises((E_n, n_lin), (E_q, model.flow_m3_s + q_off))
+    rises = lin.rises((E_n, n_lin), (E_q, model.flow_m3_s + q_off))
     cons = [(G_f, h_f)]
     for g in groups:
         sel = [r for r in rows if r.group == g]
-        E = np.vstack([r.alpha * r1[0] + r.beta * r2[0] for r in sel])
-        e = np.array([r.const_bar + bias_bar.get(r.name, 0.0) + r.alpha * r1[1] + r.beta * r2[1] for r in sel])
+        E = np.vstack([_row_expr(r, rises, 0, 0.0) for r in sel])
+        e = np.array([_row_expr(r, rises, 1, r.const_bar + bias_bar.get(r.name, 0.0)) for r in sel])
         lo = np.array([r.lower_bar for r in sel])
         hi = np.array([r.upper_bar for r in sel])
         cons.append(soft_rows(E, e, lo, hi, slack_cols[g], nz))
@@ -135,3 +134,18 @@ def steady_target(model: DesignModel, d: float, setpoint_m3_s: float, reference_
     slack = float(res.x[n_u + 1:].max()) if groups else 0.0
     return SteadyTarget(True, "solved", tuple(float(v) for v in n_lin + du), model.flow_m3_s + q_s,
                         q_s - q_ref, slack, res.solve_ms)
+
+
+def _row_value(r, bias_bar, rise):
+    v = r.const_bar + bias_bar.get(r.name, 0.0)
+    for c, x in zip(r.coef, rise, strict=True):
+        v = v + c * x
+    return v
+
+
+def _row_expr(r, rises, part: int, start):
+    """sum_j c_j rises[j][part], summed in station order (start + c_1 x_1 + c_2 x_2 for two stations)."""
+    v = r.coef[0] * rises[0][part] if part == 0 else start + r.coef[0] * rises[0][part]
+    for j in range(1, len(rises)):
+        v = v + r.coef[j] * rises[j][part]
+    return v

@@ -67,6 +67,7 @@ from controller.mpc.target import SteadyTarget
 from controller.mpc.wave_model import WaveModel
 from oilline.config import PlantConfig
 from oilline.hydraulics.line import Line
+from oilline.hydraulics.steady import SplitRule
 
 __all__ = ["WaveMpc", "WaveSolution"]
 
@@ -114,8 +115,9 @@ class WaveMpc(MpcBase):
         Control cycle. [s]
     """
 
-    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float):
-        super().__init__(plant_config, settings, cycle_s)
+    def __init__(self, plant_config: PlantConfig, settings: AdaptiveMpcSettings, cycle_s: float,
+                 split_rule: SplitRule = "centre"):
+        super().__init__(plant_config, settings, cycle_s, split_rule)
         self.ws = settings.wave
         self.model: WaveModel | None = None
         self.kf: WaveKalman | None = None
@@ -197,10 +199,11 @@ class WaveMpc(MpcBase):
         if not self.ws.pressure_measurements:
             return []
         st = self.config.pipeline.stations
-        n1, n2 = (s_.name.lower() for s_ in st)
-        out = [(f"{n1}_discharge_pressure_bar", m.discharge_row(0)),
-               (f"{n2}_suction_pressure_bar", m.suction_row(1)),
-               (f"{n2}_discharge_pressure_bar", m.discharge_row(1))]
+        out = []
+        for k, s_ in enumerate(st):
+            if k > 0:
+                out.append((f"{s_.name.lower()}_suction_pressure_bar", m.suction_row(k)))
+            out.append((f"{s_.name.lower()}_discharge_pressure_bar", m.discharge_row(k)))
         for km in self.config.pipeline.route_points_km:
             out.append((f"route_{km:g}km_pressure_bar".replace(".", "p"), m.pressure_row(km)))
         return out
@@ -283,25 +286,29 @@ class WaveMpc(MpcBase):
         n = m.n_nodes
         rises = np.array(self.line.station_rises_pa(m.speeds, m.flow_m3_s)) / BAR
         out = []
-        n1, n2 = (st.name.lower() for st in self.config.pipeline.stations)
+        # Station k's rows: discharge = its section's first node, suction = the section upstream's last node,
+        # dP = their difference (NPS-1's suction is the supply tank: no deviation).
+        side: dict[str, tuple[tuple[int, float], ...]] = {}
+        for k, st in enumerate(self.config.pipeline.stations):
+            nm = st.name.lower()
+            side[f"{nm}_discharge"] = ((g.section_start[k], 1.0),)
+            if k > 0:
+                side[f"{nm}_suction"] = ((g.section_end[k - 1], 1.0),)
+                side[f"{nm}_dp"] = ((g.section_start[k], 1.0), (g.section_end[k - 1], -1.0))
+            else:
+                side[f"{nm}_dp"] = ((g.section_start[0], 1.0),)
         for r in rows:
             hit = self._rows_cache.get(r.name)
             if hit is None:
                 w = np.zeros(n)
-                if r.name == f"{n1}_discharge" or r.name == f"{n1}_dp":
-                    w[g.section_start[0]] = 1.0
-                elif r.name == f"{n2}_suction":
-                    w[g.section_end[0]] = 1.0
-                elif r.name == f"{n2}_discharge":
-                    w[g.section_start[1]] = 1.0
-                elif r.name == f"{n2}_dp":
-                    w[g.section_start[1]] = 1.0
-                    w[g.section_end[0]] = -1.0
+                if r.name in side:
+                    for node, v in side[r.name]:
+                        w[node] = v
                 elif r.x_km is None:
                     raise ValueError(f"pressure row {r.name} has no position on the line")
                 else:
                     w = m.pressure_row(float(r.x_km))[:n]
-                hit = _Rows(r, w, float(r.value_bar(rises[0], rises[1])))
+                hit = _Rows(r, w, float(r.value_bar(*rises)))
                 self._rows_cache[r.name] = hit
             out.append(hit)
         return out
@@ -518,7 +525,7 @@ class WaveMpc(MpcBase):
         pred = Prediction(y_free, self._Phi_y, S_free, self._M, hp, hu)
         lin = RiseLinearisation.at(self.line, speeds_now, self._flow_estimate())
         spread = lin.gain_bar * self.limits.rate_per_cycle * hu + 3.0
-        rows = self.pmap.select_rows(float(lin.rise_bar[0]), float(lin.rise_bar[1]), spread)
+        rows = self.pmap.select(lin.rise_bar, spread)
         wrows = self._wave_rows(rows)
         discharge = [w for w in wrows if w.row.name.endswith("_discharge")]
         groups = sorted({w.row.group for w in wrows}) + [f"rate_{w.row.name}" for w in discharge]

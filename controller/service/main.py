@@ -232,7 +232,7 @@ class ControllerService:
         if state is not None:
             core.set_setpoint(state.setpoint_m3_s)
             if state.manual_speeds and mode == Mode.MANUAL:
-                core.op.manual_speeds = (state.manual_speeds[0], state.manual_speeds[1])
+                core.op.manual_speeds = tuple(state.manual_speeds)
             restored = restore_operating(core, state)
             if any(view.running) and state.mode == Mode.STOPPING:
                 core.command("stop", t0, user="warm-restart")
