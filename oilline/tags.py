@@ -36,6 +36,7 @@ __all__ = [
     "Tag",
     "TagTable",
     "REGISTER_WIDTH",
+    "STATION_ROLES",
     "station_tag",
     "load_tag_table",
     "render_register_map",
@@ -48,6 +49,14 @@ TagKind = Literal["measurement", "quality", "status", "state", "command"]
 
 REGISTER_WIDTH: dict[str, int] = {"bool": 1, "uint16": 1, "uint32": 2, "float32": 2}
 """Number of table entries (bits or 16-bit registers) a value of each type occupies."""
+
+STATION_ROLES = (
+    "suction_pressure_bar", "discharge_pressure_bar", "speed", "status_word", "trip_cause", "speed_target",
+    "running", "tripped", "local_mode", "cutback_active", "stopped_locally", "run", "trip_reset",
+    "speed_setpoint", "mode_request",
+)
+"""The signals every station's PLC offers (``<station>_<role>``): the plant process and the controller service
+need all of them for each station of the line they serve."""
 
 _INT_MAX = {"uint16": 0xFFFF, "uint32": 0xFFFF_FFFF}
 _BIT_TABLES = ("coil", "discrete_input")
@@ -220,6 +229,19 @@ class TagTable(Frozen):
             return (0, 0)
         start = tags[0].address
         return start, max(t.end for t in tags) - start
+
+    def require_stations(self, station_names, line: str = "the line") -> None:
+        """A :class:`ConfigError` unless the table offers every station's signals (``STATION_ROLES``)."""
+        missing = [n for n in station_names if any(station_tag(n, r) not in self.by_name for r in STATION_ROLES)]
+        if missing:
+            described = [n for n in station_names if n not in missing]
+            raise ConfigError(
+                f"the tag table has no signals for station(s) {', '.join(missing)} of {line} "
+                f"({len(station_names)} stations; it describes {', '.join(described) or 'none of them'}): the plant "
+                "process, the controller service and the HIL run serve a line whose every station the tag table "
+                "describes (config/tags.toml: the study's NPS1 and NPS2); run this line offline with oilpipe study "
+                "(docs/lines.md)"
+            )
 
     @property
     def measurements(self) -> tuple[Tag, ...]:

@@ -51,7 +51,7 @@ from pathlib import Path
 
 import tomli_w
 
-from oilline.config import ConfigError, default_config_dir, load_plant_config
+from oilline.config import ConfigError, default_config_dir
 from oilline.scenarios import (
     CommandEvent,
     LineupEvent,
@@ -59,8 +59,10 @@ from oilline.scenarios import (
     ModeEvent,
     Scenario,
     load_scenario,
+    scenario_plant_config,
     scenarios_dir,
 )
+from oilline.tags import load_tag_table
 
 __all__ = ["add_arguments", "run", "HilRun"]
 
@@ -663,7 +665,9 @@ def run(args: argparse.Namespace) -> int:
     # Everything that can be wrong with the input is found before any process starts.
     scenario = load_scenario(args.scenario)
     path = _scenario_path(args.scenario)
-    plant_config = load_plant_config().model_copy(update={"plant_model": scenario.plant_model})
+    plant_config = scenario_plant_config(scenario).model_copy(update={"plant_model": scenario.plant_model})
+    load_tag_table().require_stations([s.name for s in plant_config.pipeline.stations],
+                                      scenario.plant_config or "config/pipeline.toml")
     ctl_path = default_config_dir() / scenario.controller_config if scenario.controller_config else None
     controller_name = args.controller or load_controller_settings(ctl_path).operating_controller
     out = check_out_dir(args.out)

@@ -71,6 +71,7 @@ from oilline.scenarios import (
     StationTripEvent,
     ViscosityStep,
     load_scenario,
+    scenario_plant_config,
 )
 from oilline.signals import measurement_names
 from oilline.tagcodec import TagCodec, float32_to_registers, next_counter, registers_to_float32
@@ -779,10 +780,17 @@ def truth_record(out: PlantOutputs, stations: tuple[StationStatus, ...] | None =
 
 def build(args: argparse.Namespace) -> tuple[PlantCore, ProcessOptions]:
     """Load every file the options name; raises ConfigError."""
-    config = load_plant_config(args.config)
+    if args.scenario:
+        scenario = load_scenario(args.scenario)
+        config = scenario_plant_config(scenario, args.config)  # the scenario's line, unless --config names one
+    else:
+        config = load_plant_config(args.config)
+        scenario = _default_scenario(config)
     if args.plant_model is not None:
         config = config.model_copy(update={"plant_model": args.plant_model})
-    scenario = load_scenario(args.scenario) if args.scenario else _default_scenario(config)
+    table = load_tag_table(args.tags)
+    line = args.config or scenario.plant_config or "config/pipeline.toml"
+    table.require_stations([s.name for s in config.pipeline.stations], str(line))
     if args.seed is not None:
         scenario = scenario.model_copy(update={"noise": scenario.noise.model_copy(update={"seed": args.seed})})
     plc = load_plc_config(args.plc)
@@ -791,7 +799,7 @@ def build(args: argparse.Namespace) -> tuple[PlantCore, ProcessOptions]:
             plc = PlcConfig.model_validate(plc.model_dump() | {"allowed_writers": tuple(args.allow_writer)})
         except ValidationError as exc:
             raise ConfigError(format_validation_error("--allow-writer", exc)) from None
-    core = PlantCore(config, scenario, plc, load_tag_table(args.tags), args.cycle_s, lockstep=args.lockstep)
+    core = PlantCore(config, scenario, plc, table, args.cycle_s, lockstep=args.lockstep)
     options = ProcessOptions(
         host=args.host, port=args.port, admin_port=args.admin_port, opcua=args.opcua,
         opcua_endpoint=args.opcua_endpoint, time_scale=args.time_scale, lockstep=args.lockstep,

@@ -10,7 +10,7 @@ what Kubernetes does, each change named here:
 - a ``secret`` volume with ``items`` crashes podman 4.3 (nil dereference in ``VolumeFromSecret``): the
   same files, laid out as the items say, come from a host directory;
 - podman 4.3 does not create the subdirectory of a ConfigMap item's path (``scenarios/paper.toml``):
-  the volume is created first with ``scenarios/`` in it;
+  the volume is created first with ``scenarios/`` and ``lines/`` in it;
 - there are no Services (no cluster DNS): the controller's pod gets ``hostAliases`` ``plant`` -> the
   plant pod's address; NetworkPolicies are not enforced by podman (their content is checked in
   tests/test_deploy.py), nor are probes run on a machine without systemd (the test probes instead).
@@ -166,7 +166,8 @@ def test_rendered_manifests_run_under_podman_kube_play(tmp_path):
     try:
         pm.run("volume", "create", volume)
         mount = Path(pm.run("volume", "inspect", "--format", "{{.Mountpoint}}", volume).stdout.strip())
-        (mount / "scenarios").mkdir()
+        for sub in ("scenarios", "lines"):  # the items' subdirectories (podman 4.3 creates none)
+            (mount / sub).mkdir()
         (tmp_path / "plant.yaml").write_text(yaml.safe_dump_all([cm, *plant_docs]))
         pm.run("kube", "play", str(tmp_path / "plant.yaml"))
         plant_pod, ctl_pod = pods

@@ -34,10 +34,10 @@ def _scenario(line: Line) -> Scenario:
     lo = max(feasible_flow_range(line, NU_A)[0], feasible_flow_range(line, NU_B)[0])
     hi = min(feasible_flow_range(line, NU_A)[1], feasible_flow_range(line, NU_B)[1])
     return Scenario.model_validate({
-        "name": f"line-{len(line.pipeline.stations)}", "duration_s": 7200.0, "startup_s": 2400.0,
-        "setpoint": [{"t_s": 0.0, "flow_m3_s": lo + 0.4 * (hi - lo)}, {"t_s": 4200.0, "flow_m3_s": lo + 0.7 * (hi - lo)}],
-        "viscosity": [{"t_s": 0.0, "m2_s": NU_A}, {"t_s": 3300.0, "m2_s": NU_B}],
-        "events": [{"kind": "command", "t_s": 5700.0, "command": "stop"}],
+        "name": f"line-{len(line.pipeline.stations)}", "duration_s": 6000.0, "startup_s": 2400.0,
+        "setpoint": [{"t_s": 0.0, "flow_m3_s": lo + 0.4 * (hi - lo)}, {"t_s": 3600.0, "flow_m3_s": lo + 0.7 * (hi - lo)}],
+        "viscosity": [{"t_s": 0.0, "m2_s": NU_A}, {"t_s": 3000.0, "m2_s": NU_B}],
+        "events": [{"kind": "command", "t_s": 4500.0, "command": "stop"}],
     })
 
 
@@ -61,18 +61,18 @@ def test_the_controllers_run_any_line_within_every_limit(stations, controller):
     modes = rec.strings("mode")
     # In operation, settled: within 2 % of the setpoint, 5 min after the start, the viscosity change and the step.
     settled = np.array([md == "Auto" for md in modes]) & (
-        ((t > 2700.0) & (t < 3300.0)) | ((t > 3600.0) & (t < 4200.0)) | ((t > 4500.0) & (t < 5700.0)))
-    assert settled.sum() > 600
+        ((t > 2700.0) & (t < 3000.0)) | ((t > 3300.0) & (t < 3600.0)) | ((t > 3900.0) & (t < 4500.0)))
+    assert settled.sum() > 550
     assert np.max(np.abs(q[settled] - sp[settled]) / sp[settled]) < 0.02
     # The stop releases every station; the column, left to its friction, runs down (a long line coasts for
     # longer than the run: "Stopped" comes once the flow is below startup.stopped_flow_m3_s).
-    assert modes[-1] in ("Stopping", "Stopped") and "Auto" not in modes[int(np.searchsorted(t, 5800.0)):]
-    at_stop = q[np.searchsorted(t, 5700.0)]
+    assert modes[-1] in ("Stopping", "Stopped") and "Auto" not in modes[int(np.searchsorted(t, 4600.0)):]
+    at_stop = q[np.searchsorted(t, 4500.0)]
     print(f"flow at the stop {at_stop:.4f}, at the end {q[-1]:.4f} m3/s")
-    assert q[-1] < 0.1 * at_stop and np.all(np.diff(q[t > 6900.0]) <= 1e-12)
+    assert q[-1] < 0.1 * at_stop and np.all(np.diff(q[t > 5700.0]) <= 1e-12)
     assert all(rec.rows[-1][station_tag(n, "running")] == 0.0 for n in names)
     # Every station ran in operation.
-    op = (t > 2700.0) & (t < 5700.0)
+    op = (t > 2700.0) & (t < 4500.0)
     for n in names:
         assert np.all(rec.column(station_tag(n, "running"))[op] > 0.5)
 

@@ -253,3 +253,24 @@ def test_steady_states_of_the_five_station_line(tmp_path):
 def test_steady_names_a_bad_line_and_a_bad_option():
     assert "no such built-in line (choose from study, trunk-520)" in one_error_line(oilpipe("steady", "--line", "nope"))
     assert "--viscosity = 1.0: outside the allowed range" in one_error_line(oilpipe("steady", "--viscosity", "1.0"))
+
+
+def test_a_line_the_tag_table_does_not_describe_is_refused_by_the_processes_not_by_the_study(tmp_path):
+    """The trunk scenarios run offline; the plant process and the HIL run refuse them before starting anything,
+    naming the stations the tag table lacks."""
+    for argv in (("hil", "--scenario", "trunk-startup", "--lockstep", "--out", str(tmp_path / "hil")),
+                 ("plant", "--scenario", "trunk-startup", "--lockstep"),
+                 ("plant", "--config", "config/lines/trunk-520.toml", "--lockstep")):
+        proc = oilpipe(*argv)
+        assert proc.returncode == 2, argv
+        line = one_error_line(proc)
+        assert "the tag table has no signals for station(s) HPS1, PS2, PS3, PS4, PS5" in line, line
+        assert "oilpipe study" in line
+    assert not (tmp_path / "hil").exists()  # nothing started, nothing written
+    short = tmp_path / "trunk-short.toml"  # a scenario of its own on the trunk: the study finds the line
+    short.write_text('name = "trunk-short"\nplant_config = "lines/trunk-520.toml"\nduration_s = 300.0\n'
+                     'start_from_rest = false\nsetpoint = [{ t_s = 0.0, flow_m3_s = 1.40 }]\n')
+    proc = oilpipe("study", "--scenario", str(short), "--controllers", "pid", "--no-report",
+                   "--out", str(tmp_path / "study"), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "limit violations 0" in proc.stdout

@@ -297,3 +297,16 @@ def test_range_ends_are_compared_as_float32(codec):
     above = [top[0], top[1] + 1]  # the next float32 up
     with pytest.raises(CodecError, match="outside"):
         codec.decode_write("holding_register", 0, above)
+
+
+def test_the_table_says_which_stations_of_a_line_it_lacks():
+    table = load_tag_table()
+    table.require_stations(["NPS1", "NPS2"])  # the study's line: every signal of both stations
+    with pytest.raises(ConfigError, match=r"no signals for station\(s\) NPS3 of lines/x.toml \(3 stations; it "
+                                          r"describes NPS1, NPS2\)"):
+        table.require_stations(["NPS1", "NPS2", "NPS3"], "lines/x.toml")
+    # One signal short is short: a table without NPS2's run coil does not describe NPS2.
+    short = TagTable.model_validate(table.model_dump() | {"tags": [t.model_dump() for t in table.tags
+                                                                    if t.name != "nps2_run"]})
+    with pytest.raises(ConfigError, match=r"station\(s\) NPS2 "):
+        short.require_stations(["NPS1", "NPS2"])

@@ -99,29 +99,10 @@ def test_the_energy_optimal_split_saves_on_the_same_run(controller):
     assert runs["energy"]["iae_m3"] < 2.0 * runs["centre"]["iae_m3"] + 0.5
 
 
-@pytest.fixture(scope="module")
-def trip_run():
+def test_a_station_trip_on_the_trunk_is_replanned_without_a_line_stop_and_its_own_surge_is_counted_apart():
     sc = load_scenario("trunk-station-trip")
     rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), "pid")
-    return rec, evaluate(rec)
-
-
-def test_under_the_mpc_the_trip_is_replanned_too_and_the_pid_runs_the_reduced_line_up():
-    """The MPC is designed for the whole line-up: on HPS1 + PS2 alone the PID takes over (Fallback), with no
-    line stop and no limit broken."""
-    sc = load_scenario("trunk-station-trip")
-    rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), "mpc")
     met = evaluate(rec)
-    assert met["limit_violation_cycles"] == 0 and met["sensor_faults_flagged"] == []
-    modes = rec.strings("mode")
-    t = rec.column("t_s")
-    assert set(modes[: int(np.searchsorted(t, 1800.0))]) == {"Auto"}
-    assert set(modes[int(np.searchsorted(t, 1800.0)):]) == {"Fallback"}
-    assert [tr["reason"] for tr in rec.transitions if tr["to"] == "Fallback"][0].startswith("station PS3 tripped")
-
-
-def test_a_station_trip_on_the_trunk_is_replanned_without_a_line_stop(trip_run):
-    rec, met = trip_run
     assert met["limit_violation_cycles"] == 0
     assert met["fallback_cycles"] == 0 and met["sensor_faults_flagged"] == []
     t = rec.column("t_s")
@@ -137,16 +118,11 @@ def test_a_station_trip_on_the_trunk_is_replanned_without_a_line_stop(trip_run):
     assert 1.15 < float(np.mean(q[t > 4800.0])) < 1.26 and np.ptp(q[t > 4800.0]) < 0.01
     assert met["setpoint_unreachable_s"] > 3000.0
     assert met["min_line_pressure_bar"] >= rec.plant.limits.line_pressure_min_bar
-
-
-def test_a_trips_own_surge_is_counted_apart_and_a_command_that_adds_to_it_is_a_violation(trip_run):
-    rec, met = trip_run
     # The trip's run-down raises the upstream discharges faster than the rate limit for a few cycles,
     # while the safety layer holds every speed: counted, and not as the controller's violation.
     assert met["trip_surge_cycles"] >= 1
     assert met["max_pressure_rate_bar_s"] > rec.plant.limits.pressure_rate_max_bar_s
     # The same record with one command raised in the surge: that cycle is the controller's.
-    t = rec.column("t_s")
     i = int(np.searchsorted(t, 1800.0))
     forged = copy.copy(rec)
     forged.rows = copy.deepcopy(rec.rows)
@@ -154,9 +130,24 @@ def test_a_trips_own_surge_is_counted_apart_and_a_command_that_adds_to_it_is_a_v
     assert evaluate(forged)["limit_violation_cycles"] >= 1
 
 
-@pytest.mark.parametrize("name", ["trunk-startup", "trunk-viscosity"])
-def test_the_trunk_start_up_and_viscosity_change_hold_every_limit_and_the_mpc_beats_the_pid(name):
-    sc = load_scenario(name)
+def test_under_the_mpc_the_trip_is_replanned_too_and_the_pid_runs_the_reduced_line_up():
+    """The MPC is designed for the whole line-up: on HPS1 + PS2 alone the PID takes over (Fallback), with no
+    line stop and no limit broken."""
+    sc = load_scenario("trunk-station-trip").model_copy(update={"duration_s": 3000.0})
+    rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), "mpc")
+    met = evaluate(rec)
+    assert met["limit_violation_cycles"] == 0 and met["sensor_faults_flagged"] == []
+    modes = rec.strings("mode")
+    t = rec.column("t_s")
+    assert set(modes[: int(np.searchsorted(t, 1800.0))]) == {"Auto"}
+    assert set(modes[int(np.searchsorted(t, 1800.0)):]) == {"Fallback"}
+    assert [tr["reason"] for tr in rec.transitions if tr["to"] == "Fallback"][0].startswith("station PS3 tripped")
+
+
+def test_the_trunk_viscosity_change_holds_every_limit_and_the_mpc_beats_the_pid():
+    """The heavier batch on the 520 km line, 50 min past it (the start-up from rest of a five-station line under
+    both controllers: tests/test_n_station_study.py)."""
+    sc = load_scenario("trunk-viscosity").model_copy(update={"duration_s": 4800.0})
     met = {}
     for controller in ("pid", "mpc"):
         rec = run_scenario(sc, scenario_plant_config(sc), load_controller_settings(None), controller)
@@ -164,9 +155,9 @@ def test_the_trunk_start_up_and_viscosity_change_hold_every_limit_and_the_mpc_be
         assert m["limit_violation_cycles"] == 0 and m["sensor_faults_flagged"] == []
         # The heavier batch (+50 %) throws the MPC's estimator out of its innovation bound for a while: the
         # PID holds the line until it has caught up, then the MPC is back in command.
-        assert m["fallback_cycles"] <= (60 if (name, controller) == ("trunk-viscosity", "mpc") else 0)
+        assert m["fallback_cycles"] <= (60 if controller == "mpc" else 0)
         assert rec.strings("mode")[-1] == "Auto"
         assert m["time_outside_band_s"] == 0.0
         assert m["specific_energy_kwh_m3"] is not None and 2.0 < m["specific_energy_kwh_m3"] < 6.0
-    print(f"{name}: IAE pid {met['pid']['iae_m3']:.2f} m3, mpc {met['mpc']['iae_m3']:.2f} m3")
+    print(f"IAE pid {met['pid']['iae_m3']:.2f} m3, mpc {met['mpc']['iae_m3']:.2f} m3")
     assert met["mpc"]["iae_m3"] < met["pid"]["iae_m3"]

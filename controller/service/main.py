@@ -74,6 +74,8 @@ class ControllerService:
         self.plant_config = load_plant_config(ctl.plant_config)
         self.settings = load_controller_settings(ctl.controller_config)
         self.table = load_tag_table(ctl.tags)
+        self.table.require_stations([s.name for s in self.plant_config.pipeline.stations],
+                                    str(ctl.plant_config or "config/pipeline.toml"))
         self.codec = TagCodec(self.table)
         self.scenario = load_scenario(ctl.scenario) if ctl.scenario else None
         cycle_s = config.cycle.cycle_s
