@@ -239,6 +239,15 @@ def main(argv: list[str] | None = None) -> int:
         sig = terminated_by()
         print(f"oilpipe {args.command}: {'terminated (SIGTERM)' if sig else 'interrupted'}", file=sys.stderr)
         return 128 + sig if sig else 130
+    except Exception:
+        if not signalled():
+            raise
+        # The signal's KeyboardInterrupt surfaced as another error (a library's cleanup raising while it
+        # unwound, or a child stopped on the way out): the command was interrupted, and says so.
+        logging.getLogger("oilpipe").debug("error while interrupted", exc_info=True)
+        sig = terminated_by()
+        print(f"oilpipe {args.command}: {'terminated (SIGTERM)' if sig else 'interrupted'}", file=sys.stderr)
+        return 128 + sig if sig else 130
     except BrokenPipeError:  # output piped into head and the like: not an error of ours
         sys.stderr.close()
         return 0

@@ -63,6 +63,7 @@ from oilline.scenarios import (
     scenarios_dir,
 )
 from oilline.tags import load_tag_table
+from oilpipe.cliutil import signalled
 
 __all__ = ["add_arguments", "run", "HilRun"]
 
@@ -396,6 +397,8 @@ class HilRun:
         if self.operator == "opcua":
             asyncio.run(self._operate(progress))
         while ctl.alive():
+            if signalled():  # a KeyboardInterrupt that something swallowed (a __del__, a cleanup): stop all the same
+                raise KeyboardInterrupt
             done = _cycles_done(self.metrics_port)
             if done is not None and progress:
                 progress(min(done, total), total)

@@ -161,7 +161,7 @@ def test_sigint_to_hil_stops_its_plant_and_controller(tmp_path):
         words = hil.read_line(120).split()
         plant_pid, ctl_pid = int(words[3].rstrip(",")), int(words[6])
         hil.signal(signal.SIGINT)
-        assert hil.wait(60) == 130
+        assert hil.wait(60) == 130, hil.stderr()[-3000:]
         wait_until(lambda: not pid_alive(plant_pid) and not pid_alive(ctl_pid), 30,
                    what="the plant and the controller gone")
     finally:
