@@ -100,7 +100,7 @@ def _dompc_controller(ctl: AdaptiveMpc, line: Line):
     lin = RiseLinearisation.at(line, m.speeds, m.flow_m3_s)
     rows, _ = ctl.mpc.select(lin)
     for r in rows:
-        value = r.const_bar + r.alpha * rises[0] + r.beta * rises[1]
+        value = r.const_bar + sum(c * x for c, x in zip(r.coef, rises, strict=True))
         if np.isfinite(r.upper_bar):
             mpc.set_nl_cons(f"{r.name}_max", value, ub=r.upper_bar, soft_constraint=True,
                             penalty_term_cons=ms.slack_penalty)

@@ -151,11 +151,12 @@ def _sequence(split: SplitMap, q_a: float, t_a: float, t_b: float) -> tuple[list
     return times, tables, run_from
 
 
-def _unwind(split: SplitMap, q_a: float, t1: float, t2: float) -> tuple[list[NDArray], list[NDArray], list[float]]:
+def _unwind(split: SplitMap, q_a: float, t1: float, t2: float,
+            flows: list[float], maps: list) -> tuple[list[NDArray], list[NDArray], list[float]]:
     """The stations after the head hand their shares back in reverse order over [t1, t2] (the start-up's
-    engagements walked backwards): pieces of times and speeds, and the time each station stops."""
+    engagements, ``_engagement_flows``, walked backwards): pieces of times and speeds, and the time each
+    station stops."""
     count = split.stations
-    flows, maps = _engagement_flows(split, q_a)
     slot = (t2 - t1) / max(count - 1, 1)
     times: list[NDArray] = []
     tables: list[NDArray] = []
@@ -249,9 +250,9 @@ def stop_plan(
     t_c = np.linspace(0.0, t1, _SAMPLES)
     sp_c[0] = speeds
     # ... the others hand their shares back to the head station ...
-    times, tables, run_until = _unwind(split, q_a, t1, t2)
+    flows, maps = _engagement_flows(split, q_a)
+    times, tables, run_until = _unwind(split, q_a, t1, t2, flows, maps)
     # ... and the head station alone ramps the line down to rest.
-    flows, _ = _engagement_flows(split, q_a)
     q_ramp = np.linspace(flows[0] if flows else q_a, 0.0, _SAMPLES)
     head = np.zeros((_SAMPLES, split.stations))
     head[:, 0] = [split.head_alone_speed(q) for q in q_ramp]

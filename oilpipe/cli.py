@@ -236,21 +236,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oilpipe {args.command}: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        sig = terminated_by()
-        print(f"oilpipe {args.command}: {'terminated (SIGTERM)' if sig else 'interrupted'}", file=sys.stderr)
-        return 128 + sig if sig else 130
+        return _interrupted(args.command)
     except Exception:
         if not signalled():
             raise
         # The signal's KeyboardInterrupt surfaced as another error (a library's cleanup raising while it
         # unwound, or a child stopped on the way out): the command was interrupted, and says so.
         logging.getLogger("oilpipe").debug("error while interrupted", exc_info=True)
-        sig = terminated_by()
-        print(f"oilpipe {args.command}: {'terminated (SIGTERM)' if sig else 'interrupted'}", file=sys.stderr)
-        return 128 + sig if sig else 130
+        return _interrupted(args.command)
     except BrokenPipeError:  # output piped into head and the like: not an error of ours
         sys.stderr.close()
         return 0
+
+
+def _interrupted(command: str) -> int:
+    """Say how the command ended; its exit status, 128 + the signal."""
+    sig = terminated_by()
+    print(f"oilpipe {command}: {'terminated (SIGTERM)' if sig else 'interrupted'}", file=sys.stderr)
+    return 128 + sig if sig else 130
 
 
 def run(argv: list[str] | None = None) -> NoReturn:

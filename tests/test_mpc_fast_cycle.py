@@ -9,7 +9,7 @@ import pytest
 from controller.base import ProcessValues
 from controller.mpc.adaptive import AdaptiveMpc
 from controller.mpc.design_model import PressureMap, linearise_exact
-from controller.mpc.mpc import TwoStationMpc
+from controller.mpc.mpc import StationMpc
 from controller.mpc.qp import QpData, QpSolver, RiseLinearisation, solve_qp
 from controller.mpc.settings import AdaptiveMpcSettings, MpcSettings
 from oilline.hydraulics.steady import steady_point_for_flow
@@ -38,7 +38,7 @@ def test_condensed_qp_equals_the_builders_composition(line, horizons, split):
     hp, hu = horizons
     s = MpcSettings(prediction_horizon=hp, control_horizon=hu, split_weight=split)
     pmap = PressureMap(line, s.pressure_margin_bar, s.suction_margin_bar)
-    mpc = TwoStationMpc(pmap, s, (0.5, 0.5), (1.1, 1.1), 0.02, 0.8, 1e-5)
+    mpc = StationMpc(pmap, s, (0.5, 0.5), (1.1, 1.1), 0.02, 0.8, 1e-5)
     rng = np.random.default_rng(7)
     rows_seen = set()
     for k in range(60):
@@ -61,17 +61,17 @@ def test_condensed_qp_equals_the_builders_composition(line, horizons, split):
 
 
 def _brute_force_rows(pmap: PressureMap, r1: float, r2: float, spread) -> list[str]:
-    """select_rows' definition: every station row by its reach, every node at the centre and all eight corners."""
+    """select's definition: every station row by its reach, every node at the centre and all eight corners."""
     sp = np.broadcast_to(np.asarray(spread, dtype=float), (2,))
     out = [r.name for r in pmap.station_rows
-           if r.value_bar(r1, r2) - r.lower_bar <= abs(r.alpha) * sp[0] + abs(r.beta) * sp[1]
-           or r.upper_bar - r.value_bar(r1, r2) <= abs(r.alpha) * sp[0] + abs(r.beta) * sp[1]]
+           if r.value_bar(r1, r2) - r.lower_bar <= abs(r.coef[0]) * sp[0] + abs(r.coef[1]) * sp[1]
+           or r.upper_bar - r.value_bar(r1, r2) <= abs(r.coef[0]) * sp[0] + abs(r.coef[1]) * sp[1]]
     d1 = np.array([0.0, -1.0, 1.0, 0.0, 0.0, -1.0, -1.0, 1.0, 1.0]) * sp[0]
     d2 = np.array([0.0, 0.0, 0.0, -1.0, 1.0, -1.0, 1.0, -1.0, 1.0]) * sp[1]
     nodes = pmap.node_rows
     c = np.array([r.const_bar for r in nodes])
-    a = np.array([r.alpha for r in nodes])
-    b = np.array([r.beta for r in nodes])
+    a = np.array([r.coef[0] for r in nodes])
+    b = np.array([r.coef[1] for r in nodes])
     v = c[:, None] + a[:, None] * (r1 + d1[None, :]) + b[:, None] * (r2 + d2[None, :])
     reach = np.abs(a) * sp[0] + np.abs(b) * sp[1]
     chosen: set[int] = set()
@@ -98,7 +98,7 @@ def test_fast_row_selection_chooses_what_the_definition_chooses(line):
                   else rng.uniform(0.1, 30.0, size=1))
         if i % 10 == 0:
             spread = -np.atleast_1d(spread)
-        fast = [r.name for r in pmap.select_rows(r1, r2, spread)]
+        fast = [r.name for r in pmap.select((r1, r2), spread)]
         assert fast == _brute_force_rows(pmap, r1, r2, spread), (r1, r2, spread)
         with_nodes += any(n.startswith("line_") for n in fast)
     assert with_nodes > 500  # the node part was exercised, not only the station rows

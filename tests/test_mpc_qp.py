@@ -7,7 +7,7 @@ import pytest
 
 from controller.mpc.design_model import DesignModel, PressureMap, linearise_exact, linearise_study
 from controller.mpc.ladder import FallbackLadder
-from controller.mpc.mpc import TwoStationMpc, first_move_gains
+from controller.mpc.mpc import StationMpc, first_move_gains
 from controller.mpc.qp import (
     QpData,
     QpSolver,
@@ -85,7 +85,7 @@ def test_prediction_matches_stepping_the_model(line):
 def _mpc(line, **kw):
     s = MpcSettings(**kw)
     pmap = PressureMap(line, s.pressure_margin_bar, s.suction_margin_bar)
-    return TwoStationMpc(pmap, s, (0.5, 0.5), (1.1, 1.1), 0.02, 0.5 * 2.0 * 0.8, 1e-6), s
+    return StationMpc(pmap, s, (0.5, 0.5), (1.1, 1.1), 0.02, 0.5 * 2.0 * 0.8, 1e-6), s
 
 
 def test_unconstrained_case_matches_the_analytic_solution(line):

@@ -33,10 +33,10 @@ __all__ = ["MpcBase", "ladder_status"]
 
 RANGE_CACHE_ENTRIES = 32
 """Feasible ranges kept, one per viscosity step: an oil that wanders does not grow the cache without bound."""
-VISCOSITY_STEP = {1: 0.01, 2: 0.01}
-"""How far the viscosity estimate moves before the feasible range and the reference split are computed again, by
-number of stations: 1 % with one or two (closed forms, about 20 ms and 0.3 ms), 5 % with more (linear programs:
-0.7 s and 8 ms on five stations; 5 % of viscosity moves a range's ends by well under 1 %)."""
+VISCOSITY_STEP, VISCOSITY_STEP_MANY = 0.01, 0.05
+"""How far the viscosity estimate moves before the feasible range and the reference split are computed again:
+1 % with one or two stations (closed forms, about 20 ms and 0.3 ms), 5 % with more (linear programs: 0.7 s and
+8 ms on five stations; 5 % of viscosity moves a range's ends by well under 1 %)."""
 
 
 def ladder_status(rung: int, estimator_fault: bool, unreachable: bool) -> str:
@@ -109,7 +109,7 @@ class MpcBase(ABC):
         self._bias: dict[str, float] = {}
         self._ref_cache: tuple[float, float, tuple[float, ...]] | None = None
         self._range_cache: dict[int, tuple[float, float] | None] = {}
-        self._viscosity_step = VISCOSITY_STEP.get(len(plant_config.pipeline.stations), 0.05)
+        self._viscosity_step = VISCOSITY_STEP if len(plant_config.pipeline.stations) <= 2 else VISCOSITY_STEP_MANY
         self._unreachable = False
         self._unreachable_count = 0
         self._fault_cycles = 0

@@ -186,7 +186,7 @@ class CondensedQp:
         t1 = np.array([e[0] for e in table], dtype=np.intp)
         t0 = np.array([e[1] for e in table], dtype=np.intp)
         sign = np.array([e[2] for e in table])
-        coef = sign[:, None] * np.array([e[3].coefficients for e in table]).reshape(len(table), self.n_u)
+        coef = sign[:, None] * np.array([e[3].coef for e in table]).reshape(len(table), self.n_u)
         is_rate = np.array([e[5] < 0 for e in table])
         p_t = np.zeros((nz, nz))
         q_t = np.zeros(nz)

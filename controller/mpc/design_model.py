@@ -246,18 +246,6 @@ class PressureRow:
             v = v + c * r
         return v
 
-    @property
-    def coefficients(self) -> tuple[float, ...]:
-        return self.coef
-
-    @property
-    def alpha(self) -> float:
-        return self.coef[0]
-
-    @property
-    def beta(self) -> float:
-        return self.coef[1]
-
 
 class PressureMap:
     """Affine map from the stations' rises to every limited pressure of the line, for any number of stations.
@@ -348,11 +336,6 @@ class PressureMap:
         self._lim_tol = 1e-6 * (1.0 + np.abs(self._lim_value))
         self._node_reach = np.abs(self._node_k)
         self._corners = _box_points(N)
-
-    def select_rows(self, *args) -> list[PressureRow]:
-        """``select_rows(r1, ..., rN, spread)``: the two-station call spelled for N (see ``select``)."""
-        *rises, spread = args
-        return self.select(rises, spread)
 
     def select(self, rises_bar, spread_bar) -> list[PressureRow]:
         """The rows that can bind while the rises stay within +-spread of ``rises_bar`` (one per station). [bar]"""

@@ -40,7 +40,7 @@ from controller.mpc.qp import (
 )
 from controller.mpc.settings import MpcSettings
 
-__all__ = ["MpcSolution", "StationMpc", "TwoStationMpc", "first_move_gains"]
+__all__ = ["MpcSolution", "StationMpc", "first_move_gains"]
 
 Array = NDArray[np.float64]
 
@@ -185,9 +185,6 @@ class StationMpc:
         return MpcSolution(True, tuple(float(v) for v in plan[0]), plan, "solved", res.cost, slack,
                            res.iterations, res.solve_ms, flow, data.G.shape[0])
 
-
-TwoStationMpc = StationMpc
-"""The name it had while it ran two stations only."""
 
 
 def first_move_gains(model: DesignModel, horizon: int, control_horizon: int, output_weight: float,
